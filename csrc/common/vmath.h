@@ -1,12 +1,18 @@
-// Branch-free exp / expm1 that GCC and Clang auto-vectorise inside
-// `#pragma omp simd` loops (libm calls would stay scalar). Accuracy: a few ulp
-// over the whole range; exp returns exactly 0 below the smallest normal number
-// (no subnormal results), +inf above the largest, and propagates NaN.
+// Branch-free exp / expm1 for scalars, which GCC and Clang auto-vectorise
+// inside `#pragma omp simd` loops (libm calls would stay scalar), and for the
+// explicit vectors of simd.h: every function is a template over the argument
+// type V (float, double, simd::Vec<float>, simd::Vec<double>), with the same
+// arithmetic lane by lane. Accuracy: a few ulp over the whole range; exp
+// returns exactly 0 below the smallest normal number (no subnormal results),
+// +inf above the largest, and propagates NaN.
 #pragma once
 
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <type_traits>
+
+#include "common/simd.h"
 
 namespace mononerd {
 namespace vmath {
@@ -40,53 +46,56 @@ struct ExpConsts<double> {
   static constexpr Int bias = 1023;
 };
 
+// Scalar type S and same-width integer type I of a scalar or a simd vector.
+template <typename V, typename = void>
+struct Lane {
+  using S = V;
+  using I = typename ExpConsts<V>::Int;
+};
+
+template <typename V>
+struct Lane<V, std::enable_if_t<!std::is_arithmetic_v<V>>> {
+  using S = std::remove_cv_t<std::remove_reference_t<decltype(V{}[0])>>;
+  using I = simd::Mask<S>;
+};
+
+// Reinterpret the bits of a value as another type of the same size.
+template <typename To, typename From>
+inline To bit_cast(const From& x) {
+  static_assert(sizeof(To) == sizeof(From), "bit_cast: sizes differ");
+  To y;
+  std::memcpy(&y, &x, sizeof(To));
+  return y;
+}
+
 // exp(r) - 1 for |r| <= ln2/2, by Taylor series in Horner form (the terms
 // left out are below half an ulp: degree 7 for float, 13 for double).
-template <typename T>
-inline T expm1_reduced(T r);
-
-template <>
-inline float expm1_reduced<float>(float r) {
-  float p = 1.0f / 5040.0f;
-  p = p * r + 1.0f / 720.0f;
-  p = p * r + 1.0f / 120.0f;
-  p = p * r + 1.0f / 24.0f;
-  p = p * r + 1.0f / 6.0f;
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  return p * r;
-}
-
-template <>
-inline double expm1_reduced<double>(double r) {
-  double p = 1.0 / 6227020800.0;
-  p = p * r + 1.0 / 479001600.0;
-  p = p * r + 1.0 / 39916800.0;
-  p = p * r + 1.0 / 3628800.0;
-  p = p * r + 1.0 / 362880.0;
-  p = p * r + 1.0 / 40320.0;
-  p = p * r + 1.0 / 5040.0;
-  p = p * r + 1.0 / 720.0;
-  p = p * r + 1.0 / 120.0;
-  p = p * r + 1.0 / 24.0;
-  p = p * r + 1.0 / 6.0;
-  p = p * r + 0.5;
-  p = p * r + 1.0;
-  return p * r;
-}
-
-template <typename T>
-inline T bits_to(typename ExpConsts<T>::Int i) {
-  T f;
-  std::memcpy(&f, &i, sizeof(T));
-  return f;
-}
-
-template <typename T>
-inline typename ExpConsts<T>::Int to_bits(T f) {
-  typename ExpConsts<T>::Int i;
-  std::memcpy(&i, &f, sizeof(T));
-  return i;
+template <typename V>
+inline V expm1_reduced(V r) {
+  using S = typename Lane<V>::S;
+  if constexpr (std::is_same_v<S, float>) {
+    V p = r * (1.0f / 5040.0f) + 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    return p * r;
+  } else {
+    V p = r * (1.0 / 6227020800.0) + 1.0 / 479001600.0;
+    p = p * r + 1.0 / 39916800.0;
+    p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0;
+    p = p * r + 1.0 / 40320.0;
+    p = p * r + 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    return p * r;
+  }
 }
 
 // exp(x) and expm1(x) from one range reduction: x = n ln2 + r, |r| <= ln2/2,
@@ -95,30 +104,46 @@ inline typename ExpConsts<T>::Int to_bits(T f) {
 // read off the bits of the rounding sum (no float->int64 conversion, which
 // AVX2 lacks); 2^n is applied as 2^(n-1) * 2 when n > 0 so that n = 128
 // (float) / 1024 (double) does not overflow the exponent field.
-template <typename T>
+template <typename V>
 struct ExpPair {
-  T exp, expm1;
+  V exp, expm1;
 };
 
-template <typename T>
-inline ExpPair<T> exp_pair(T x) {
-  using C = ExpConsts<T>;
-  using Int = typename C::Int;
-  T xc = x < C::lo ? T(C::lo) : x;
-  xc = xc > C::hi ? T(C::hi) : xc;
-  const T kd = xc * C::log2e + C::round_magic;
-  const T n = kd - C::round_magic;
-  const Int ni = to_bits<T>(kd) - to_bits<T>(T(C::round_magic));
-  const T r = (xc - n * C::ln2_hi) - n * C::ln2_lo;
-  const T q = expm1_reduced<T>(r);
-  const Int pos = ni > 0 ? Int(1) : Int(0);
-  T s = bits_to<T>((ni - pos + C::bias) << C::mant_bits);
-  s = ni > 0 ? s * T(2) : s;
-  T e = s * q + s;
-  T em1 = s * q + (s - T(1));
-  const T inf = std::numeric_limits<T>::infinity();
-  e = x < C::lo ? T(0) : e;
-  em1 = x < C::lo ? T(-1) : em1;
+// The shared range reduction: the series q = expm1(r) and the bits of n.
+template <typename V>
+struct Reduced {
+  V q;
+  typename Lane<V>::I n;
+};
+
+template <typename V>
+inline Reduced<V> reduce(V xc) {
+  using S = typename Lane<V>::S;
+  using I = typename Lane<V>::I;
+  using C = ExpConsts<S>;
+  const V kd = xc * C::log2e + C::round_magic;
+  const V n = kd - C::round_magic;
+  const I ni = bit_cast<I>(kd) - bit_cast<typename C::Int>(C::round_magic);
+  const V r = (xc - n * C::ln2_hi) - n * C::ln2_lo;
+  return {expm1_reduced(r), ni};
+}
+
+template <typename V>
+inline ExpPair<V> exp_pair(V x) {
+  using S = typename Lane<V>::S;
+  using I = typename Lane<V>::I;
+  using C = ExpConsts<S>;
+  V xc = x < C::lo ? C::lo : x;
+  xc = xc > C::hi ? C::hi : xc;
+  const Reduced<V> red = reduce(xc);
+  const I pos = (red.n > 0) & 1;
+  V s = bit_cast<V>((red.n - pos + C::bias) << C::mant_bits);
+  s = red.n > 0 ? s * S(2) : s;
+  V e = s * red.q + s;
+  V em1 = s * red.q + (s - S(1));
+  const S inf = std::numeric_limits<S>::infinity();
+  e = x < C::lo ? S(0) : e;
+  em1 = x < C::lo ? S(-1) : em1;
   e = x > C::hi ? inf : e;
   em1 = x > C::hi ? inf : em1;
   e = x != x ? x : e;
@@ -127,39 +152,34 @@ inline ExpPair<T> exp_pair(T x) {
 }
 
 // exp_pair for x <= 0 (or NaN), the case of every attenuation factor: no
-// overflow handling, and n <= 0 needs no exponent split.
-template <typename T>
-inline ExpPair<T> exp_pair_nonpos(T x) {
-  using C = ExpConsts<T>;
-  using Int = typename C::Int;
-  const T xc = x < C::lo ? T(C::lo) : x;
-  const T kd = xc * C::log2e + C::round_magic;
-  const T n = kd - C::round_magic;
-  const Int ni = to_bits<T>(kd) - to_bits<T>(T(C::round_magic));
-  const T r = (xc - n * C::ln2_hi) - n * C::ln2_lo;
-  const T q = expm1_reduced<T>(r);
-  const T s = bits_to<T>((ni + C::bias) << C::mant_bits);
-  T e = s * q + s;
-  T em1 = s * q + (s - T(1));
-  e = x < C::lo ? T(0) : e;
-  em1 = x < C::lo ? T(-1) : em1;
-  e = x != x ? x : e;
-  em1 = x != x ? x : em1;
+// overflow handling, and n <= 0 needs no exponent split. A NaN x gives a NaN
+// series, hence NaN results, without a select; below the cutoff expm1 is
+// already -1 exactly (s q + (s - 1) with s = 2^-126 rounds to -1).
+template <typename V>
+inline ExpPair<V> exp_pair_nonpos(V x) {
+  using S = typename Lane<V>::S;
+  using C = ExpConsts<S>;
+  const V xc = simd::max(V{} + C::lo, x);
+  const Reduced<V> red = reduce(xc);
+  const V s = bit_cast<V>((red.n + C::bias) << C::mant_bits);
+  V e = s * red.q + s;
+  const V em1 = s * red.q + (s - S(1));
+  e = x < C::lo ? S(0) : e;
   return {e, em1};
 }
 
-template <typename T>
-inline T exp(T x) {
+template <typename V>
+inline V exp(V x) {
   return exp_pair(x).exp;
 }
 
-template <typename T>
-inline T exp_nonpos(T x) {
+template <typename V>
+inline V exp_nonpos(V x) {
   return exp_pair_nonpos(x).exp;
 }
 
-template <typename T>
-inline T expm1(T x) {
+template <typename V>
+inline V expm1(V x) {
   return exp_pair(x).expm1;
 }
 

@@ -39,33 +39,45 @@ inline void prefetch_run_for_write(T* p, int64_t n) {
   for (int64_t i = 0; i < n; i += kLine) __builtin_prefetch(p + i, 1);
 }
 
-// sigma(s) and its derivatives for the SDF mode (Laplace CDF, Eq. 3/4).
-template <typename T>
+// sigma(s) and its derivatives for the SDF mode (Laplace CDF, Eq. 3/4), for a
+// scalar or a simd vector V of samples.
+template <typename V>
 struct Laplace {
-  T sigma, dsigma_ds, dsigma_dbeta;
+  V sigma, dsigma_ds, dsigma_dbeta;
 };
 
-template <typename T>
-inline Laplace<T> laplace_density(T s, T inv_beta) {
-  const T a = s > T(0) ? -s : s;  // -|s|
-  const T e = vmath::exp_nonpos(a * inv_beta);
-  const T half_e = T(0.5) * e;
-  const T sigma = inv_beta * (s > T(0) ? half_e : T(1) - half_e);
-  const T dsds = -inv_beta * inv_beta * half_e;
+template <typename V, typename S>
+inline Laplace<V> laplace_density(V s, S inv_beta) {
+  const V a = s > S(0) ? -s : s;  // -|s|
+  const V e = vmath::exp_nonpos(a * inv_beta);
+  const V ce = (S(0.5) * inv_beta) * e;  // the same rounding as laplace_sigma
+  const V sigma = s > S(0) ? ce : inv_beta - ce;
+  const V dsds = -inv_beta * ce;
   // sigma = g(s/beta)/beta  =>  d sigma / d beta = -(sigma + s dsigma/ds) / beta,
-  // which for s > 0 is -(half_e / beta^2) (1 - s / beta): factored, it has no
+  // which for s > 0 is -(ce / beta) (1 - s / beta): factored, it has no
   // cancellation near s = beta; for s <= 0 both terms are >= 0.
-  const T inner = s > T(0) ? inv_beta * half_e * (T(1) - s * inv_beta) : sigma + s * dsds;
-  const T dsdb = -inner * inv_beta;
+  const V inner = s > S(0) ? ce * (S(1) - s * inv_beta) : sigma + s * dsds;
+  const V dsdb = -inner * inv_beta;
   return {sigma, dsds, dsdb};
+}
+
+// sigma(s) alone for a simd vector of samples, as laplace_density computes it:
+// the sign bit of s picks the branch (both agree at s = 0).
+template <typename V, typename S>
+inline V laplace_sigma(V s, S inv_beta) {
+  using I = typename vmath::Lane<V>::I;
+  const I sign = simd::splat_int<S>(std::numeric_limits<simd::Int<S>>::min());
+  const V neg_abs = vmath::bit_cast<V>(vmath::bit_cast<I>(s) | sign);  // -|s|
+  const V ce = (S(0.5) * inv_beta) * vmath::exp_nonpos(neg_abs * inv_beta);
+  return simd::select_sign(s, inv_beta - ce, ce);
 }
 
 // exp and expm1 of -tau or -P. In SDF mode sigma >= 0 by construction, so the
 // argument is <= 0 and the cheaper non-positive variant applies; a density
 // given by the caller may be negative (invalid but propagated like the
 // reference does), so it takes the general one.
-template <bool kNonPos, typename T>
-inline vmath::ExpPair<T> attenuation(T x) {
+template <bool kNonPos, typename V>
+inline vmath::ExpPair<V> attenuation(V x) {
   if constexpr (kNonPos) {
     return vmath::exp_pair_nonpos(x);
   } else {
@@ -132,109 +144,140 @@ void check_out(const V& v, const std::vector<int64_t>& shape, const char* name) 
     throw std::invalid_argument(std::string(name) + ": the W axis must have unit stride");
 }
 
-template <typename T, bool kSdfMode>
-void forward_impl(const Inputs<T>& in, View<T, 4>* out_values, View<T, 3> out_depth,
-                  View<T, 3> out_opacity, View<T, 4>* out_weights, View<int32_t, 3> kstop,
-                  View<double, 3> pstop, int num_threads) {
-  const int64_t B = in.B, K = in.K, D = in.D, H = in.H, W = in.W;
+// Forward outputs of one launch.
+template <typename T>
+struct Outputs {
+  View<T, 4>* values;   // [B, K, H, W], null when K == 0
+  View<T, 3> depth, opacity;
+  View<T, 4>* weights;  // [B, D, H, W], null unless requested
+  View<int32_t, 3> kstop;
+  View<double, 3> pstop;
+};
+
+// Per-plane constants of batch item b: -(t_{k+1} - t_k) and (t_k + t_{k+1}) / 2.
+template <typename T>
+struct Planes {
+  std::vector<T> neg_dt, mid;
+  Planes(const Inputs<T>& in, int64_t b)
+      : neg_dt(static_cast<size_t>(in.D)), mid(static_cast<size_t>(in.D)) {
+    for (int64_t d = 0; d < in.D; ++d) {
+      const T t0 = in.t(b, d), t1 = in.t(b, d + 1);
+      neg_dt[static_cast<size_t>(d)] = -(t1 - t0);
+      mid[static_cast<size_t>(d)] = T(0.5) * (t0 + t1);
+    }
+  }
+};
+
+// The forward of one group of n <= kLanes adjacent pixels of row (b, h),
+// starting at column w0: the ray march runs front to back over the D planes
+// with the whole per-pixel state in simd registers. Each plane reads half a
+// cache line of every input stream, and the next group reads the other half
+// from L1. (Measured here: software prefetching does not help this order, and
+// tiles of wider runs with the state kept in L1 between blocks of planes are
+// slower.)
+// kK is the number of value channels when known at compile time (their sums
+// then stay in registers), -1 otherwise.
+//
+// Per plane: tau = sigma (t_{k+1} - t_k) ray_norm, exp(-tau) and expm1(-tau)
+// from one range reduction, w = T (-expm1(-tau)), T <- T exp(-tau), and the
+// compensated sum P + Pc of tau while the ray is live (P <= CUTOFF so far);
+// P and Pc then freeze at P_kstop, and kstop counts the live planes.
+template <typename T, bool kSdfMode, int kK, bool kFull>
+void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& planes,
+                   int64_t b, int64_t h, int64_t w0, int n, simd::Vec<T>* acc_buf) {
+  using V = simd::Vec<T>;
+  using M = simd::Mask<T>;
+  const int64_t D = in.D, K = kK >= 0 ? kK : in.K;
   const T inv_beta = kSdfMode ? T(1) / in.beta : T(0);
   const T cutoff = static_cast<T>(Cutoff<T>::value);
-  parallel_for(B * H, num_threads, [&](int64_t row) {
-    const int64_t b = row / H, h = row % H;
-    std::vector<T> acc(static_cast<size_t>(std::max<int64_t>(K, 1) * kTile));
-    // P (log-transmittance) is a compensated sum (Ogita-Rump-Oishi Sum2): P + Pc
-    // is accurate to about twice the working precision; pst + pst_lo hold it
-    // at the stop index.
-    alignas(64) T P[kTile], Pc[kTile], pst[kTile], pst_lo[kTile];
-    alignas(64) T Tr[kTile], op[kTile], dep[kTile], wk[kTile], rn[kTile];
-    alignas(64) int32_t kst[kTile];
-    for (int64_t w0 = 0; w0 < W; w0 += kTile) {
-      const int64_t n = std::min(kTile, W - w0);
-      const T* rnp = in.ray_norm.ptr(b, h, w0);
-      for (int64_t w = 0; w < n; ++w) {
-        P[w] = Pc[w] = pst[w] = pst_lo[w] = T(0);
-        Tr[w] = T(1);
-        op[w] = T(0);
-        dep[w] = T(0);
-        rn[w] = rnp[w];
-        kst[w] = static_cast<int32_t>(D);
-      }
-      std::fill(acc.begin(), acc.end(), T(0));
-      for (int64_t d = 0; d < D; ++d) {
-        T* wout = out_weights ? out_weights->ptr(b, d, h, w0) : nullptr;
-        // Early ray termination: once every ray of the tile has T == 0 (its
-        // log-transmittance passed the cutoff, so kstop is set), all later
-        // weights are exactly 0.
-        int alive = 0;
-        for (int64_t w = 0; w < n; ++w) alive |= Tr[w] != T(0);
-        if (!alive) {
-          if (wout) std::fill(wout, wout + n, T(0));
-          continue;
-        }
-        if (d + kPrefetch < D) {
-          prefetch_run(in.field.ptr(b, d + kPrefetch, h, w0), n);
-          for (int64_t c = 0; c < K; ++c) prefetch_run(in.values->ptr(b, c, d + kPrefetch, h, w0), n);
-        }
-        const T t0 = in.t(b, d), t1 = in.t(b, d + 1);
-        const T dt = t1 - t0, mid = T(0.5) * (t0 + t1);
-        const T* f = in.field.ptr(b, d, h, w0);
-        const int32_t di = static_cast<int32_t>(d);
-#pragma omp simd
-        for (int64_t w = 0; w < n; ++w) {
-          T sigma;
-          if constexpr (kSdfMode) {
-            sigma = laplace_density(f[w], inv_beta).sigma;
-          } else {
-            sigma = f[w];
-          }
-          const T tau = sigma * (dt * rn[w]);
-          const auto ex = attenuation<kSdfMode>(-tau);  // exp(-tau), expm1(-tau)
-          const T E = ex.exp;
-          const T weight = Tr[w] * -ex.expm1;
-          wk[w] = weight;
-          op[w] += weight;
-          dep[w] += weight * mid;
-          // TwoSum: Pn + err == P + tau exactly; the errors are summed apart.
-          const T Pn = P[w] + tau;
-          const T bb = Pn - P[w];
-          const T err = (P[w] - (Pn - bb)) + (tau - bb);
-          const bool cross = (kst[w] == static_cast<int32_t>(D)) & (Pn > cutoff);
-          pst[w] = cross ? P[w] : pst[w];
-          pst_lo[w] = cross ? Pc[w] : pst_lo[w];
-          kst[w] = cross ? di : kst[w];
-          Pc[w] += err;
-          P[w] = Pn;
-          Tr[w] *= E;  // flushes to 0 below the smallest normal (FTZ)
-        }
-        if (wout) std::copy(wk, wk + n, wout);
-        for (int64_t c = 0; c < K; ++c) {
-          const T* v = in.values->ptr(b, c, d, h, w0);
-          T* a = acc.data() + c * kTile;
-#pragma omp simd
-          for (int64_t w = 0; w < n; ++w) a[w] += wk[w] * v[w];
-        }
-      }
-      const T bgd = in.bg_depth(b);
-      T* dp = out_depth.ptr(b, h, w0);
-      T* opp = out_opacity.ptr(b, h, w0);
-      int32_t* ks = kstop.ptr(b, h, w0);
-      double* ps = pstop.ptr(b, h, w0);
-      for (int64_t w = 0; w < n; ++w) {
-        dp[w] = dep[w] + (T(1) - op[w]) * bgd;
-        opp[w] = op[w];
-        ks[w] = kst[w];
-        ps[w] = kst[w] == static_cast<int32_t>(D)
-                    ? static_cast<double>(P[w]) + static_cast<double>(Pc[w])
-                    : static_cast<double>(pst[w]) + static_cast<double>(pst_lo[w]);
-      }
-      for (int64_t c = 0; c < K; ++c) {
-        const T bg = in.bg_value(c);
-        T* o = out_values->ptr(b, c, h, w0);
-        const T* a = acc.data() + c * kTile;
-        for (int64_t w = 0; w < n; ++w) o[w] = a[w] + (T(1) - op[w]) * bg;
-      }
+
+  V local_acc[kK > 0 ? kK : 1];
+  V* acc = kK >= 0 ? local_acc : acc_buf;
+  for (int64_t c = 0; c < K; ++c) acc[c] = V{};
+  V P{}, Pc{}, op{}, dep{};
+  V Tr = simd::splat<T>(1);
+  M live = simd::splat_int<T>(-1);  // all ones while P <= CUTOFF
+  M kst{};                          // live planes so far: kstop at the end
+  const V rn = simd::load_n<kFull>(in.ray_norm.ptr(b, h, w0), n);
+
+  const T* f = in.field.ptr(b, 0, h, w0);
+  const int64_t fd = in.field.stride[1];
+  const T* v0 = in.values ? in.values->ptr(b, 0, 0, h, w0) : nullptr;
+  const int64_t vc = in.values ? in.values->stride[1] : 0;
+  const int64_t vd = in.values ? in.values->stride[2] : 0;
+  T* wp = out.weights ? out.weights->ptr(b, 0, h, w0) : nullptr;
+  const int64_t wd = out.weights ? out.weights->stride[1] : 0;
+  int64_t d = 0;
+  for (; d < D; ++d, f += fd, v0 += vd, wp += wd) {
+    // Early ray termination: once every ray of the group has T == 0 (its
+    // log-transmittance passed the cutoff, so kstop is set), all later
+    // weights are exactly 0.
+    if (!simd::any(Tr != T(0))) break;
+    const V s = simd::load_n<kFull>(f, n);
+    V sigma;
+    if constexpr (kSdfMode) {
+      sigma = laplace_sigma(s, inv_beta);
+    } else {
+      sigma = s;
     }
+    const V ntau = sigma * (planes.neg_dt[static_cast<size_t>(d)] * rn);  // -tau
+    const auto ex = attenuation<kSdfMode>(ntau);  // exp(-tau), expm1(-tau)
+    const V nw = Tr * ex.expm1;                   // -w
+    if (wp) simd::store_n<kFull>(wp, -nw, n);
+    op -= nw;
+    dep -= nw * planes.mid[static_cast<size_t>(d)];
+    for (int64_t c = 0; c < K; ++c) acc[c] -= nw * simd::load_n<kFull>(v0 + c * vc, n);
+    // TwoSum: Pn + err == P + tau exactly; the errors are summed apart.
+    const V Pn = P - ntau;
+    const V bb = Pn - P;
+    const V err = (P - (Pn - bb)) - (ntau + bb);
+    live &= ~(Pn > cutoff);
+    kst -= live;
+    P = live ? Pn : P;
+    Pc += vmath::bit_cast<V>(vmath::bit_cast<M>(err) & live);
+    Tr *= ex.exp;  // flushes to 0 below the smallest normal (FTZ)
+  }
+  for (; wp && d < D; ++d, wp += wd) simd::store_n<kFull>(wp, V{}, n);
+
+  const T bgd = in.bg_depth(b);
+  const V rest = T(1) - op;
+  simd::store_n<kFull>(out.depth.ptr(b, h, w0), dep + rest * bgd, n);
+  simd::store_n<kFull>(out.opacity.ptr(b, h, w0), op, n);
+  for (int64_t c = 0; c < K; ++c)
+    simd::store_n<kFull>(out.values->ptr(b, c, h, w0), acc[c] + rest * in.bg_value(c), n);
+  int32_t* ks = out.kstop.ptr(b, h, w0);
+  double* ps = out.pstop.ptr(b, h, w0);
+  for (int i = 0; i < n; ++i) {
+    ks[i] = static_cast<int32_t>(kst[i]);
+    ps[i] = static_cast<double>(P[i]) + static_cast<double>(Pc[i]);
+  }
+}
+
+template <typename T, bool kSdfMode, int kK>
+void forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
+  constexpr int N = simd::kLanes<T>;
+  parallel_for(in.B * in.H, num_threads, [&](int64_t row) {
+    const int64_t b = row / in.H, h = row % in.H;
+    const Planes<T> planes(in, b);
+    std::vector<simd::Vec<T>> acc(static_cast<size_t>(kK >= 0 ? 0 : in.K));
+    int64_t w0 = 0;
+    for (; w0 + N <= in.W; w0 += N)
+      forward_group<T, kSdfMode, kK, true>(in, out, planes, b, h, w0, N, acc.data());
+    if (w0 < in.W)
+      forward_group<T, kSdfMode, kK, false>(in, out, planes, b, h, w0,
+                                            static_cast<int>(in.W - w0), acc.data());
   });
+}
+
+template <typename T, bool kSdfMode>
+void forward_dispatch(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
+  if (in.K == 3) {
+    forward_impl<T, kSdfMode, 3>(in, out, num_threads);
+  } else if (in.K == 0) {
+    forward_impl<T, kSdfMode, 0>(in, out, num_threads);
+  } else {
+    forward_impl<T, kSdfMode, -1>(in, out, num_threads);
+  }
 }
 
 template <typename T, bool kSdfMode>
@@ -407,9 +450,10 @@ void forward_typed(const std::optional<py::array>& values, const py::array& fiel
   check_out<T>(oo, {in.B, in.H, in.W}, "out_opacity");
   check_out<T>(ok, {in.B, in.H, in.W}, "out_kstop");
   check_out<T>(op, {in.B, in.H, in.W}, "out_pstop");
+  const Outputs<T> out{ov ? &*ov : nullptr, od, oo, ow ? &*ow : nullptr, ok, op};
   py::gil_scoped_release release;
-  auto impl = in.mode == kSdf ? forward_impl<T, true> : forward_impl<T, false>;
-  impl(in, ov ? &*ov : nullptr, od, oo, ow ? &*ow : nullptr, ok, op, num_threads);
+  auto impl = in.mode == kSdf ? forward_dispatch<T, true> : forward_dispatch<T, false>;
+  impl(in, out, num_threads);
 }
 
 template <typename T>

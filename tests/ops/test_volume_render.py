@@ -186,6 +186,19 @@ def test_small_shapes(backend, shape):
     assert_parity(make_case(B, K, D, H, W, device=device_for(backend)), backend)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("K", [0, 1, 3, 4])
+def test_cpp_lane_groups(K, dtype):
+    """The cpp forward marches groups of 8 (float) / 4 (double) pixels with a
+    partial last group; K = 3 and K = 0 have their own code paths."""
+    tol = TOL32 if dtype == torch.float32 else 1e-10
+    for W in (1, 3, 4, 5, 7, 8, 9, 16, 17, 33):
+        case = make_case(B=2, K=max(K, 1), D=7, H=2, W=W, dtype=dtype, seed=W, surface=W % 2 == 1)
+        if K == 0:
+            case["values"] = None
+        assert_parity(case, "cpp", tol=tol, ref_dtype=torch.float64, beta_tol=1e-4)
+
+
 @pytest.mark.parametrize("backend", FUSED_BACKENDS)
 def test_batch_items_have_their_own_planes(backend):
     case = make_case(B=3, device=device_for(backend))
@@ -506,7 +519,8 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(B=st.integers(1, 3), K=st.integers(1, 4), D=st.integers(1, 12), H=st.integers(1, 4),
        W=st.integers(1, 80), seed=st.integers(0, 10_000), surface=st.booleans(),
        log_beta=st.floats(-4.0, 0.0), sdf_log_scale=st.floats(-4.0, 1.0),
