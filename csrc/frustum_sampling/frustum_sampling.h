@@ -37,9 +37,10 @@
 // scatter are vector loops over C. With channel-strided (default NCDHW)
 // features the forward copies each tile's bounding box of the frustum into a
 // small channels-last buffer (8 x 8 transposes; sparse tiles gather plane by
-// plane instead), and channel-strided outputs / gradients are staged per tile
-// and written run by run (whole cache lines, non-temporal stores), so that no
-// loop touches C pages per item.
+// plane instead), and channel-strided outputs are staged per tile and written
+// run by run (whole cache lines, non-temporal stores); the backward runs over
+// channel-strided arrays channel by channel (below). No loop touches C pages
+// per item.
 //
 // Parallelism. Forward: one task per tile of items (16 x 16 x 8 voxels, or 1024
 // points), dynamic schedule; each output element is written once. Backward (a
@@ -49,10 +50,14 @@
 // ix interval that the row's affine depth puts there; points: a stable
 // binning), and adds the contributions of those corners. Every gradient element
 // has one writer and sums its terms in the global item order: bitwise the same
-// result for any thread count, without atomics. Channel-strided feature
-// gradients are accumulated in a channels-last scratch of one slab per thread
-// (kSlab * H * W * C values: 12.8 MB at the KITTI size) and transposed into
-// place when the slab is done; channels-last gradients are accumulated in place.
+// result for any thread count, without atomics. The items are taken in tiles
+// of a few thousand. Channels-last feature gradients: item by item, a vector
+// loop over C per corner. Channel-strided (NCDHW) ones: channel by channel over
+// the tile, reusing its weights and bases for every channel, so that one
+// channel's pass touches only the few lines of that channel's planes around the
+// tile's corners; the density gradient's sum_c G_c out_c accumulates in the same
+// pass (G_c and out_c read as the tile's row segments). Both scatter straight
+// into the gradients: the backward's temporaries are the tile's lists only.
 #pragma once
 
 #include <cmath>

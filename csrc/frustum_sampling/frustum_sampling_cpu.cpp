@@ -700,33 +700,7 @@ struct Grads {
   std::optional<View<const T, 5>> out;  // the forward output (for the density gradient)
   std::optional<View<T, 5>> gfeat;      // like features (dense)
   std::optional<View<T, 5>> gden;       // like density (dense)
-  const T* dots = nullptr;              // per item sum_c G_c out_c, when precomputed
 };
-
-// sum_c G_c out_c for every item, channel plane by channel plane along whole rows
-// (for channel-strided G / out, where the slabs would read them in short runs).
-template <typename T>
-std::vector<T> item_dots(const Args<T>& a, const Grads<T>& gr, int num_threads) {
-  std::vector<T> dots(static_cast<size_t>(a.rows() * a.NX), T(0));
-  const View<const T, 5>& G = gr.g;
-  const View<const T, 5>& O = *gr.out;
-  parallel_for(a.rows(), num_threads, [&](int64_t row) {
-    const int64_t b = row / (a.NZ * a.NY), iz = (row / a.NY) % a.NZ, iy = row % a.NY;
-    T* d = dots.data() + row * a.NX;
-    const int64_t gx = G.stride[4], ox = O.stride[4];
-    for (int64_t c = 0; c < a.C; ++c) {
-      const T* gp = G.data + b * G.stride[0] + c * G.stride[1] + iz * G.stride[2] + iy * G.stride[3];
-      const T* op = O.data + b * O.stride[0] + c * O.stride[1] + iz * O.stride[2] + iy * O.stride[3];
-      if (gx == 1 && ox == 1) {
-#pragma omp simd
-        for (int64_t ix = 0; ix < a.NX; ++ix) d[ix] += gp[ix] * op[ix];
-      } else {
-        for (int64_t ix = 0; ix < a.NX; ++ix) d[ix] += gp[ix * gx] * op[ix * ox];
-      }
-    }
-  });
-  return dots;
-}
 
 // The ix interval of a grid row whose items can have a corner in planes [lo, hi):
 // the camera depth is affine along a row, so is the D index; a margin of a
@@ -762,20 +736,35 @@ void row_range(const Args<T>& a, const double* c, const double* e, int64_t lo, i
 template <typename T>
 struct BwdTile {
   int64_t cap = 0, n = 0;
-  std::vector<int64_t> fb, gfb, gdb, goff, ooff;  // bases: features, dF target, dden; G, out
+  std::vector<int64_t> fb, gfb, gdb, goff, ooff;  // bases: features, dF, dden; G, out
   std::vector<T> w, gate, coef;                   // weights SoA [8][cap]
   std::vector<unsigned char> mask, slab_mask;     // in-bounds corners; those also in the slab
-  std::vector<T> gbuf, obuf;                      // [cap][C]: G and out of the items, channels-last
-  std::vector<int64_t> run_start, run_len;        // runs of items with consecutive offsets
-  std::vector<int64_t> item;                      // linear item index (for Grads::dots)
+  std::vector<T> gbuf;                            // [cap][C]: G of the items, channels-last
+  int64_t nrun = 0;                               // runs of items with consecutive offsets
+  std::vector<int64_t> run_start, run_len;
 
-  BwdTile(int64_t c, int64_t channels) : cap(c) {
+  // gbuf_channels: C for the vector-over-C scatter, 0 for the channel pass.
+  BwdTile(int64_t c, int64_t gbuf_channels) : cap(c) {
     const size_t s = static_cast<size_t>(c);
     fb.resize(s), gfb.resize(s), gdb.resize(s), goff.resize(s), ooff.resize(s);
     w.resize(8 * s), gate.resize(s), coef.resize(s), mask.resize(s), slab_mask.resize(s);
-    gbuf.resize(s * static_cast<size_t>(channels));
-    obuf.resize(s * static_cast<size_t>(channels));
-    run_start.resize(s), run_len.resize(s), item.resize(s);
+    gbuf.resize(s * static_cast<size_t>(gbuf_channels));
+    run_start.resize(s), run_len.resize(s);
+  }
+
+  // Split the items into runs whose G (and, with_out, out) offsets follow each other
+  // with unit stride: one grid-row segment each.
+  void find_runs(bool with_out) {
+    nrun = 0;
+    for (int64_t i = 0; i < n;) {
+      int64_t j = i + 1;
+      while (j < n && goff[static_cast<size_t>(j)] == goff[static_cast<size_t>(j - 1)] + 1 &&
+             (!with_out || ooff[static_cast<size_t>(j)] == ooff[static_cast<size_t>(j - 1)] + 1))
+        ++j;
+      run_start[static_cast<size_t>(nrun)] = i;
+      run_len[static_cast<size_t>(nrun++)] = j - i;
+      i = j;
+    }
   }
 };
 
@@ -784,50 +773,44 @@ template <typename T>
 struct BwdWork {
   BwdTile<T> tile;
   RowBuffer rows;
-  std::vector<T> gv;       // [C]
-  std::vector<T> scratch;  // channels-last accumulator of one slab (NC feature gradients)
-  std::vector<T> rowbuf;   // [C][W]: one transposed scratch row
-  BwdWork(int64_t cap, int64_t nx, int64_t C, int64_t W, int64_t scratch_size)
-      : tile(cap, C), rows(nx), gv(static_cast<size_t>(C)),
-        scratch(static_cast<size_t>(scratch_size)),
-        rowbuf(scratch_size > 0 && C > 1 ? static_cast<size_t>(C * W) : 0) {}
+  std::vector<T> gv;  // [C]
+  BwdWork(int64_t cap, int64_t nx, int64_t C, int64_t gbuf_channels)
+      : tile(cap, gbuf_channels), rows(nx), gv(static_cast<size_t>(C)) {}
 };
+
+// Prefetch the lines of p[0 .. len) (a run of one channel plane).
+template <typename T>
+inline void prefetch_run(const T* p, int64_t len) {
+  constexpr int64_t kLine = 64 / static_cast<int64_t>(sizeof(T));
+  for (int64_t k = 0; k < len; k += kLine) __builtin_prefetch(p + k);
+  __builtin_prefetch(p + len - 1);
+}
 
 template <typename T>
 struct Backward {
   const Args<T>& a;
   const Grads<T>& gr;
   CornerOffsets cof, cog, cod;
-  // Feature gradient target: the gradient itself when its channels are unit-stride
-  // (or C = 1), else a channels-last scratch of one slab, transposed at the end.
-  bool use_scratch = false;
-  int64_t ssd = 0, ssh = 0, ssw = 0;  // scratch strides (d, h, w); c has unit stride
+  // How the feature gradient is scattered. Unit channel stride (or C = 1): item by
+  // item, a vector loop over C per corner, from G gathered into gbuf [n][C].
+  // Channel-strided (dense NCDHW): channel by channel over the tile (channel_pass),
+  // so that no temporary beyond the tile's lists is needed.
+  bool vector_c = false;
 
   Backward(const Args<T>& args, const Grads<T>& grads)
       : a(args),
         gr(grads),
         cof(args.feat.stride[2], args.feat.stride[3], args.feat.stride[4]),
-        cog(0, 0, 0),
+        cog(grads.gfeat ? grads.gfeat->stride[2] : 0, grads.gfeat ? grads.gfeat->stride[3] : 0,
+            grads.gfeat ? grads.gfeat->stride[4] : 0),
         cod(grads.gden ? grads.gden->stride[2] : 0, grads.gden ? grads.gden->stride[3] : 0,
-            grads.gden ? grads.gden->stride[4] : 0) {
-    if (gr.gfeat) {
-      const View<T, 5>& G = *gr.gfeat;
-      use_scratch = a.C > 1 && G.stride[1] != 1;
-      if (use_scratch) {
-        ssw = a.C;
-        ssh = a.geo.W * a.C;
-        ssd = a.geo.H * a.geo.W * a.C;
-        cog = CornerOffsets(ssd, ssh, ssw);
-      } else {
-        cog = CornerOffsets(G.stride[2], G.stride[3], G.stride[4]);
-      }
-    }
-  }
-  int64_t scratch_size() const { return use_scratch ? kSlab * ssd : 0; }
+            grads.gden ? grads.gden->stride[4] : 0),
+        vector_c(grads.gfeat && (args.C == 1 || grads.gfeat->stride[1] == 1)) {}
+  int64_t gbuf_channels() const { return vector_c ? a.C : 0; }
 
   // Append an item if it has a corner in [lo, hi).
   inline void add(BwdTile<T>& t, int64_t b, const Corners& s, int64_t goff, int64_t ooff,
-                  int64_t item, int64_t lo, int64_t hi) const {
+                  int64_t lo, int64_t hi) const {
     const unsigned sm = s.mask & corner_mask(axis_bits(s.d0, lo, hi), 3u, 3u);
     if (sm == 0) return;
     const size_t i = static_cast<size_t>(t.n++);
@@ -841,9 +824,7 @@ struct Backward {
     t.fb[i] = a.feat_base(b, s);
     if (gr.gfeat) {
       const View<T, 5>& G = *gr.gfeat;
-      t.gfb[i] = use_scratch ? (s.d0 - lo) * ssd + s.h0 * ssh + s.w0 * ssw
-                             : b * G.stride[0] + s.d0 * G.stride[2] + s.h0 * G.stride[3] +
-                                   s.w0 * G.stride[4];
+      t.gfb[i] = b * G.stride[0] + s.d0 * G.stride[2] + s.h0 * G.stride[3] + s.w0 * G.stride[4];
     }
     if (gr.gden) {
       const View<T, 5>& G = *gr.gden;
@@ -851,7 +832,6 @@ struct Backward {
     }
     t.goff[i] = goff;
     t.ooff[i] = ooff;
-    t.item[i] = item;
   }
 
   // sum_c G_c s_c for item i, re-gathering s_c from the features.
@@ -871,14 +851,15 @@ struct Backward {
     return dot;
   }
 
-  // G of the tile's items into gbuf [n][C] (one channel plane at a time), and, for the
-  // density gradient, dot_i = sum_c G_c out_c in the same pass.
+  // G of the tile's items into gbuf [n][C] (vector_c path). With unit channel stride
+  // (with_dot: also dot_i = sum_c G_c out_c, in the same pass) a row copy per item;
+  // channel-strided G is transposed run by run (prefetched first: many misses in flight).
   void gather_g(BwdTile<T>& t, bool with_dot) const {
     const int64_t C = a.C, n = t.n;
     const int64_t gsc = gr.g.stride[1];
     T* gb = t.gbuf.data();
     T* dot = t.coef.data();
-    if (gsc == 1 || C == 1) {  // channels-last G (or one channel): one row per item
+    if (gsc == 1 || C == 1) {
       const int64_t osc = with_dot ? gr.out->stride[1] : 0;
       for (int64_t i = 0; i < n; ++i) {
         const T* gp = gr.g.data + t.goff[static_cast<size_t>(i)];
@@ -897,62 +878,84 @@ struct Backward {
       }
       return;
     }
-    const int64_t osc = with_dot ? gr.out->stride[1] : 0;
-    const bool runs_ok = gr.g.stride[4] == 1 && (!with_dot || gr.out->stride[4] == 1);
-    if (!runs_ok) {  // generic strides: element by element
-      if (with_dot) std::fill(dot, dot + n, T(0));
+    if (gr.g.stride[4] != 1) {  // generic strides: element by element
       for (int64_t c = 0; c < C; ++c) {
         const T* gp = gr.g.data + c * gsc;
         for (int64_t i = 0; i < n; ++i) gb[i * C + c] = gp[t.goff[static_cast<size_t>(i)]];
-        if (with_dot) {
-          const T* op = gr.out->data + c * osc;
-          for (int64_t i = 0; i < n; ++i)
-            dot[i] += gb[i * C + c] * op[t.ooff[static_cast<size_t>(i)]];
-        }
       }
       return;
     }
-    // Runs of items with consecutive outputs (one grid row segment each): prefetch
-    // all their lines in every channel plane first (many misses in flight), then
-    // transpose each run into channels-last rows.
-    int64_t nr = 0;
-    for (int64_t i = 0; i < n;) {
-      int64_t j = i + 1;
-      while (j < n && t.goff[static_cast<size_t>(j)] == t.goff[static_cast<size_t>(j - 1)] + 1 &&
-             (!with_dot || t.ooff[static_cast<size_t>(j)] == t.ooff[static_cast<size_t>(j - 1)] + 1))
-        ++j;
-      t.run_start[static_cast<size_t>(nr)] = i;
-      t.run_len[static_cast<size_t>(nr++)] = j - i;
-      i = j;
-    }
-    constexpr int64_t kLine = 64 / static_cast<int64_t>(sizeof(T));
+    t.find_runs(false);
     for (int64_t c = 0; c < C; ++c)
-      for (int64_t r = 0; r < nr; ++r) {
-        const int64_t i0 = t.run_start[static_cast<size_t>(r)], len = t.run_len[static_cast<size_t>(r)];
-        const T* gp = gr.g.data + c * gsc + t.goff[static_cast<size_t>(i0)];
-        for (int64_t k = 0; k < len; k += kLine) __builtin_prefetch(gp + k);
-        __builtin_prefetch(gp + len - 1);
-        if (with_dot) {
-          const T* op = gr.out->data + c * osc + t.ooff[static_cast<size_t>(i0)];
-          for (int64_t k = 0; k < len; k += kLine) __builtin_prefetch(op + k);
-          __builtin_prefetch(op + len - 1);
-        }
-      }
-    T* ob = t.obuf.data();
-    for (int64_t r = 0; r < nr; ++r) {
+      for (int64_t r = 0; r < t.nrun; ++r)
+        prefetch_run(gr.g.data + c * gsc + t.goff[static_cast<size_t>(t.run_start[static_cast<size_t>(r)])],
+                     t.run_len[static_cast<size_t>(r)]);
+    for (int64_t r = 0; r < t.nrun; ++r) {
       const int64_t i0 = t.run_start[static_cast<size_t>(r)], len = t.run_len[static_cast<size_t>(r)];
       transpose(gr.g.data + t.goff[static_cast<size_t>(i0)], gsc, gb + i0 * C, C, C, len);
-      if (with_dot)
-        transpose(gr.out->data + t.ooff[static_cast<size_t>(i0)], osc, ob + i0 * C, C, C, len);
     }
-    if (!with_dot) return;
+  }
+
+  // Prefetch channel c of G (and out) at the tile's runs.
+  void prefetch_channel(const BwdTile<T>& t, int64_t c, bool with_out) const {
+    const T* gp = gr.g.data + c * gr.g.stride[1];
+    const T* op = with_out ? gr.out->data + c * gr.out->stride[1] : nullptr;
+    for (int64_t r = 0; r < t.nrun; ++r) {
+      const size_t i0 = static_cast<size_t>(t.run_start[static_cast<size_t>(r)]);
+      const int64_t len = t.run_len[static_cast<size_t>(r)];
+      prefetch_run(gp + t.goff[i0], len);
+      if (with_out) prefetch_run(op + t.ooff[i0], len);
+    }
+  }
+
+  // Channel c of the feature gradient, dF_c[corner_k] += w_k G_c gate, item by item in
+  // the tile order (the tile's weights and bases serve every channel; the targets are
+  // the few lines of one channel's planes around the tile's corners).
+  void scatter_channel(const BwdTile<T>& t, const T* Gc, T* dF) const {
+    const int64_t n = t.n, cap = t.cap;
+    const int64_t o0 = cog.o[0], o1 = cog.o[1], o2 = cog.o[2], o3 = cog.o[3], o4 = cog.o[4],
+                  o5 = cog.o[5], o6 = cog.o[6], o7 = cog.o[7];
+    const T* w0 = t.w.data();
+    const T *w1 = w0 + cap, *w2 = w0 + 2 * cap, *w3 = w0 + 3 * cap, *w4 = w0 + 4 * cap;
+    const T *w5 = w0 + 5 * cap, *w6 = w0 + 6 * cap, *w7 = w0 + 7 * cap;
     for (int64_t i = 0; i < n; ++i) {
-      const T* gi = gb + i * C;
-      const T* oi = ob + i * C;
-      T acc = T(0);
-#pragma omp simd reduction(+ : acc)
-      for (int64_t c = 0; c < C; ++c) acc += gi[c] * oi[c];
-      dot[i] = acc;
+      const T v = Gc[t.goff[static_cast<size_t>(i)]] * t.gate[static_cast<size_t>(i)];
+      const unsigned m = t.slab_mask[static_cast<size_t>(i)];
+      const int64_t b = t.gfb[static_cast<size_t>(i)];  // corner 0 may be outside
+      if (m == 0xFFu) {
+        dF[b + o0] += w0[i] * v;
+        dF[b + o1] += w1[i] * v;
+        dF[b + o2] += w2[i] * v;
+        dF[b + o3] += w3[i] * v;
+        dF[b + o4] += w4[i] * v;
+        dF[b + o5] += w5[i] * v;
+        dF[b + o6] += w6[i] * v;
+        dF[b + o7] += w7[i] * v;
+        continue;
+      }
+      for (int k = 0; k < 8; ++k)
+        if (m >> k & 1u) dF[b + cog.o[k]] += w0[k * cap + i] * v;
+    }
+  }
+
+  // Channel by channel over the tile: with_dot, dot_i = sum_c G_c out_c (summed in
+  // channel order); with `scatter`, the channel-strided feature gradient. G_c and
+  // out_c are read as the tile's runs (the next channel's prefetched meanwhile).
+  void channel_pass(BwdTile<T>& t, bool with_dot, bool scatter) const {
+    const int64_t n = t.n;
+    T* dot = t.coef.data();
+    if (with_dot) std::fill(dot, dot + n, T(0));
+    const bool runs = gr.g.stride[4] == 1 && (!with_dot || gr.out->stride[4] == 1);
+    if (runs) t.find_runs(with_dot);
+    for (int64_t c = 0; c < a.C; ++c) {
+      if (runs && c + 1 < a.C) prefetch_channel(t, c + 1, with_dot);
+      const T* Gc = gr.g.data + c * gr.g.stride[1];
+      if (with_dot) {
+        const T* Oc = gr.out->data + c * gr.out->stride[1];
+        for (int64_t i = 0; i < n; ++i)
+          dot[i] += Gc[t.goff[static_cast<size_t>(i)]] * Oc[t.ooff[static_cast<size_t>(i)]];
+      }
+      if (scatter) scatter_channel(t, Gc, gr.gfeat->data + c * gr.gfeat->stride[1]);
     }
   }
 
@@ -972,7 +975,7 @@ struct Backward {
     }
   }
 
-  // Vector-over-C scatter into `dst` (the gradient or the slab scratch).
+  // Vector-over-C scatter into a gradient with unit channel stride.
   void feature_grad(const BwdTile<T>& t, T* dst, T* gv) const {
     const int64_t C = a.C, cap = t.cap;
     for (int64_t i = 0; i < t.n; ++i) {
@@ -999,41 +1002,24 @@ struct Backward {
       tanh_list(t.gate.data(), t.n);
     else
       std::fill(t.gate.begin(), t.gate.begin() + t.n, T(1));
-    gather_g(t, gr.gden.has_value() && gr.dots == nullptr);
-    if (gr.dots)
-      for (int64_t i = 0; i < t.n; ++i) t.coef[static_cast<size_t>(i)] = gr.dots[t.item[static_cast<size_t>(i)]];
-    if (gr.gden) density_grad(t);
-    if (gr.gfeat) feature_grad(t, use_scratch ? wk.scratch.data() : gr.gfeat->data, wk.gv.data());
+    const bool with_dot = gr.gden.has_value();
+    if (vector_c) {
+      // The dot comes with the row copy of unit-channel-stride G, else from a channel pass.
+      const bool row_dot = with_dot && (a.C == 1 || gr.g.stride[1] == 1);
+      gather_g(t, row_dot);
+      if (with_dot && !row_dot) channel_pass(t, true, false);
+      feature_grad(t, gr.gfeat->data, wk.gv.data());
+    } else {
+      channel_pass(t, with_dot, gr.gfeat.has_value());
+    }
+    if (with_dot) density_grad(t);
     t.n = 0;
   }
 
   void begin(BwdWork<T>& wk, int64_t b, int64_t lo, int64_t hi) const {
-    if (gr.gfeat) {
-      if (use_scratch)
-        std::fill(wk.scratch.begin(), wk.scratch.begin() + (hi - lo) * ssd, T(0));
-      else
-        zero_planes(*gr.gfeat, b, lo, hi);
-    }
+    if (gr.gfeat) zero_planes(*gr.gfeat, b, lo, hi);
     if (gr.gden) zero_planes(*gr.gden, b, lo, hi);
     wk.tile.n = 0;
-  }
-
-  // Flush, then move the slab scratch into the NC gradient of batch item b.
-  void end(BwdWork<T>& wk, int64_t b, int64_t lo, int64_t hi) const {
-    flush(wk);
-    if (!use_scratch) return;
-    const View<T, 5>& G = *gr.gfeat;
-    const int64_t C = a.C, H = a.geo.H, W = a.geo.W;
-    T* rows = wk.rowbuf.data();  // [C][W]
-    for (int64_t d = lo; d < hi; ++d)
-      for (int64_t h = 0; h < H; ++h) {
-        const T* src = wk.scratch.data() + (d - lo) * ssd + h * ssh;
-        transpose(src, C, rows, W, W, C);
-        for (int64_t c = 0; c < C; ++c) stream_copy(rows + c * W, G.ptr(b, c, d, h, 0), W);
-      }
-#if defined(__AVX__)
-    _mm_sfence();
-#endif
   }
 
   // One slab [lo, hi): every contribution to it, in the global item order.
@@ -1054,11 +1040,10 @@ struct Backward {
           for (int64_t ix = ib; ix < ie; ++ix) {
             if (!row_corners(wk.rows.rc, static_cast<int>(ix - ib), a.geo, &s)) continue;
             add(t, b, s, item_offset(gr.g, b, iz, iy, ix),
-                gr.out ? item_offset(*gr.out, b, iz, iy, ix) : 0,
-                ((b * a.NZ + iz) * a.NY + iy) * a.NX + ix, lo, hi);
+                gr.out ? item_offset(*gr.out, b, iz, iy, ix) : 0, lo, hi);
           }
         }
-      end(wk, b, lo, hi);
+      flush(wk);
     }
   }
 
@@ -1075,9 +1060,9 @@ struct Backward {
         const int64_t n = items[j] % a.NX;
         if (!a.point_corners(b, n, &s)) continue;
         add(t, b, s, item_offset(gr.g, b, 0, 0, n), gr.out ? item_offset(*gr.out, b, 0, 0, n) : 0,
-            b * a.NX + n, lo, hi);
+            lo, hi);
       }
-      end(wk, b, lo, hi);
+      flush(wk);
     }
   }
 };
@@ -1086,13 +1071,7 @@ template <typename T>
 void backward_impl(const Args<T>& a, const Grads<T>& grads, int num_threads) {
   const int64_t D = a.geo.D;
   const int64_t slabs = (D + kSlab - 1) / kSlab;
-  Grads<T> gr = grads;
-  std::vector<T> dots;
-  if (gr.gden && a.C > 1 && (gr.g.stride[1] != 1 || gr.out->stride[1] != 1)) {
-    dots = item_dots(a, gr, num_threads);
-    gr.dots = dots.data();
-  }
-  const Backward<T> bw(a, gr);
+  const Backward<T> bw(a, grads);
   const int64_t cap = a.pts ? kTileItems : std::max(kTileItems, a.NX);
   // Points: a stable binning of the items by the slabs their corners reach.
   std::vector<int64_t> bin_start, bin_items;
@@ -1136,14 +1115,14 @@ void backward_impl(const Args<T>& a, const Grads<T>& grads, int num_threads) {
   };
   const int64_t nx = a.pts ? 1 : a.NX;
   if (num_threads <= 1 || slabs <= 1) {
-    BwdWork<T> wk(cap, nx, a.C, a.geo.W, bw.scratch_size());
+    BwdWork<T> wk(cap, nx, a.C, bw.gbuf_channels());
     for (int64_t s = 0; s < slabs; ++s) run(s, wk);
     return;
   }
   // Each slab is one task writing only its own planes: any schedule gives the same bits.
 #pragma omp parallel num_threads(num_threads)
   {
-    BwdWork<T> wk(cap, nx, a.C, a.geo.W, bw.scratch_size());
+    BwdWork<T> wk(cap, nx, a.C, bw.gbuf_channels());
 #pragma omp for schedule(dynamic, 1)
     for (int64_t s = 0; s < slabs; ++s) run(s, wk);
   }

@@ -40,12 +40,14 @@ Layouts: inputs may have any strides. The fastest is channels-last-3d
 (``features.to(memory_format=torch.channels_last_3d)``): every trilinear corner is
 then C contiguous values, so the gather, the gated store and the backward scatter
 are vector loops over C (1.5-2x faster than NCDHW at the KITTI size, see the README
-table, and the backward needs no scratch). ``frustum_to_voxel`` returns its output in the memory
-format of ``features`` (channels-last-3d in, channels-last-3d out; ``sample_frustum``
-returns a contiguous [B, C, N]), and the input gradients come back in the memory
-format of the inputs. Memory: the forward allocates only its output; the backward
-only the input gradients, plus, for NCDHW features, a channels-last scratch of 4
-frustum planes per thread (12.8 MB at the KITTI size).
+table; the NCDHW backward runs channel by channel over tiles of items instead).
+``frustum_to_voxel`` returns its output in the memory format of ``features``
+(channels-last-3d in, channels-last-3d out; ``sample_frustum`` returns a contiguous
+[B, C, N]), and the input gradients come back in the memory format of the inputs.
+Memory, for either layout: the forward allocates its output and the backward the
+input gradients, plus small per-thread buffers for one tile of items (at the KITTI
+size about 2 MB in the forward, under 1 MB in the backward); no temporary of the size
+of the output or of the frustum.
 
 Precision: the fused kernels compute the projection and the sampling coordinates
 in float64 and the weighted sums in the input dtype. In float32 they are therefore

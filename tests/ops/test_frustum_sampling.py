@@ -158,6 +158,39 @@ def test_cpp_density_gradient_at_small_gates(cl):
 
 
 @needs_cpp
+@pytest.mark.parametrize("cl", [False, True], ids=["ncdhw", "channels_last"])
+@pytest.mark.parametrize("g_layout", ["contiguous", "channels_last", "strided"])
+@pytest.mark.parametrize("wrt", ["features", "density", "both"])
+def test_cpp_backward_paths(cl, g_layout, wrt):
+    """Every pairing of the features' layout, the upstream gradient's layout and the
+    inputs that need a gradient: the CPU backward scatters vector over C or channel
+    by channel, and takes sum_c G_c out_c from G's rows or from a channel pass. Ten
+    planes: three slabs, items on both sides of the slab borders."""
+    f, d = volumes(C=7, D=10, cl=cl)
+    proj = make_proj(2)
+    shape = (2, 7, *GRID.shape)
+    gen = torch.Generator().manual_seed(2)
+    if g_layout == "strided":  # no unit stride anywhere
+        g = torch.randn(*shape[:-1], 2 * shape[-1], generator=gen)[..., ::2]
+    else:
+        g = torch.randn(*shape, generator=gen)
+        if g_layout == "channels_last":
+            g = g.to(memory_format=torch.channels_last_3d)
+
+    def grads(backend, dt=torch.float32):
+        fl = f.detach().to(dt).requires_grad_(wrt != "density")
+        dl = d.detach().to(dt).requires_grad_(wrt != "features")
+        out = frustum_to_voxel(fl, proj.to(dt), IMG, DEPTH, GRID, density=dl, backend=backend)
+        return torch.autograd.grad(out, [x for x in (fl, dl) if x.requires_grad], g.to(dt))
+
+    # Against the float64 reference (the float32 one is itself ~1e-6 off).
+    got, want = grads("cpp"), grads("torch", torch.float64)
+    assert len(got) == (2 if wrt == "both" else 1)
+    for a, b in zip(got, want):
+        assert rel(a, b) <= 1e-5
+
+
+@needs_cpp
 def test_cpp_batch_items_use_their_own_projection():
     f, d = volumes(B=3)
     proj = make_proj(3, seed=3)
