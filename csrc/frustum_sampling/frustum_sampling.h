@@ -55,9 +55,11 @@
 // loop over C per corner. Channel-strided (NCDHW) ones: channel by channel over
 // the tile, reusing its weights and bases for every channel, so that one
 // channel's pass touches only the few lines of that channel's planes around the
-// tile's corners; the density gradient's sum_c G_c out_c accumulates in the same
-// pass (G_c and out_c read as the tile's row segments). Both scatter straight
-// into the gradients: the backward's temporaries are the tile's lists only.
+// tile's corners; the terms of consecutive items with the same corners are
+// summed before they are added (a fixed grouping: still the same bits for any
+// thread count), and the density gradient's sum_c G_c out_c accumulates in the
+// same pass (G_c and out_c read as the tile's row segments). Both scatter
+// straight into the gradients: the backward's temporaries are the tile's lists.
 #pragma once
 
 #include <cmath>

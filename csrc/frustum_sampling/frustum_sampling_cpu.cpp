@@ -737,11 +737,13 @@ template <typename T>
 struct BwdTile {
   int64_t cap = 0, n = 0;
   std::vector<int64_t> fb, gfb, gdb, goff, ooff;  // bases: features, dF, dden; G, out
-  std::vector<T> w, gate, coef;                   // weights SoA [8][cap]
+  std::vector<T> w, gate, coef;                   // weights [cap][8]
   std::vector<unsigned char> mask, slab_mask;     // in-bounds corners; those also in the slab
   std::vector<T> gbuf;                            // [cap][C]: G of the items, channels-last
   int64_t nrun = 0;                               // runs of items with consecutive offsets
   std::vector<int64_t> run_start, run_len;
+  int64_t ngroup = 0;                             // groups of items with the same corners
+  std::vector<int64_t> group_start;               // [ngroup + 1]
 
   // gbuf_channels: C for the vector-over-C scatter, 0 for the channel pass.
   BwdTile(int64_t c, int64_t gbuf_channels) : cap(c) {
@@ -749,16 +751,28 @@ struct BwdTile {
     fb.resize(s), gfb.resize(s), gdb.resize(s), goff.resize(s), ooff.resize(s);
     w.resize(8 * s), gate.resize(s), coef.resize(s), mask.resize(s), slab_mask.resize(s);
     gbuf.resize(s * static_cast<size_t>(gbuf_channels));
-    run_start.resize(s), run_len.resize(s);
+    run_start.resize(s), run_len.resize(s), group_start.resize(s + 1);
+  }
+
+  // Split the items into groups of consecutive items with the same corner cells in
+  // the slab (base and mask): far from the camera, a few voxels in a row share them.
+  void find_groups() {
+    ngroup = 0;
+    for (int64_t i = 0; i < n; ++i)
+      if (i == 0 || gfb[static_cast<size_t>(i)] != gfb[static_cast<size_t>(i - 1)] ||
+          slab_mask[static_cast<size_t>(i)] != slab_mask[static_cast<size_t>(i - 1)])
+        group_start[static_cast<size_t>(ngroup++)] = i;
+    group_start[static_cast<size_t>(ngroup)] = n;
   }
 
   // Split the items into runs whose G (and, with_out, out) offsets follow each other
-  // with unit stride: one grid-row segment each.
-  void find_runs(bool with_out) {
+  // with unit stride: one grid-row segment each (single items unless `unit`, the
+  // arrays having unit stride along x).
+  void find_runs(bool with_out, bool unit = true) {
     nrun = 0;
     for (int64_t i = 0; i < n;) {
       int64_t j = i + 1;
-      while (j < n && goff[static_cast<size_t>(j)] == goff[static_cast<size_t>(j - 1)] + 1 &&
+      while (unit && j < n && goff[static_cast<size_t>(j)] == goff[static_cast<size_t>(j - 1)] + 1 &&
              (!with_out || ooff[static_cast<size_t>(j)] == ooff[static_cast<size_t>(j - 1)] + 1))
         ++j;
       run_start[static_cast<size_t>(nrun)] = i;
@@ -814,10 +828,9 @@ struct Backward {
     const unsigned sm = s.mask & corner_mask(axis_bits(s.d0, lo, hi), 3u, 3u);
     if (sm == 0) return;
     const size_t i = static_cast<size_t>(t.n++);
-    const size_t cap = static_cast<size_t>(t.cap);
     T w[8];
     corner_weights(s, w);
-    for (int k = 0; k < 8; ++k) t.w[static_cast<size_t>(k) * cap + i] = w[k];
+    std::copy(w, w + 8, t.w.data() + 8 * i);
     t.gate[i] = a.density_sample(b, s, w);  // tanh taken in flush()
     t.mask[i] = static_cast<unsigned char>(s.mask);
     t.slab_mask[i] = static_cast<unsigned char>(sm);
@@ -836,7 +849,7 @@ struct Backward {
 
   // sum_c G_c s_c for item i, re-gathering s_c from the features.
   T dot_from_features(const BwdTile<T>& t, int64_t i) const {
-    const int64_t C = a.C, cap = t.cap;
+    const int64_t C = a.C;
     const View<const T, 5>& F = a.feat;
     const T* Gp = gr.g.data + t.goff[static_cast<size_t>(i)];
     const unsigned m = t.mask[static_cast<size_t>(i)];
@@ -845,7 +858,7 @@ struct Backward {
       const int64_t base = t.fb[static_cast<size_t>(i)] + c * F.stride[1];
       T s = T(0);
       for (int k = 0; k < 8; ++k)
-        if (m >> k & 1u) s += t.w[static_cast<size_t>(k * cap + i)] * F.data[base + cof.o[k]];
+        if (m >> k & 1u) s += t.w[static_cast<size_t>(8 * i + k)] * F.data[base + cof.o[k]];
       dot += Gp[c * gr.g.stride[1]] * s;
     }
     return dot;
@@ -896,71 +909,71 @@ struct Backward {
     }
   }
 
-  // Prefetch channel c of G (and out) at the tile's runs.
-  void prefetch_channel(const BwdTile<T>& t, int64_t c, bool with_out) const {
-    const T* gp = gr.g.data + c * gr.g.stride[1];
-    const T* op = with_out ? gr.out->data + c * gr.out->stride[1] : nullptr;
-    for (int64_t r = 0; r < t.nrun; ++r) {
-      const size_t i0 = static_cast<size_t>(t.run_start[static_cast<size_t>(r)]);
-      const int64_t len = t.run_len[static_cast<size_t>(r)];
-      prefetch_run(gp + t.goff[i0], len);
-      if (with_out) prefetch_run(op + t.ooff[i0], len);
-    }
-  }
-
-  // Channel c of the feature gradient, dF_c[corner_k] += w_k G_c gate, item by item in
-  // the tile order (the tile's weights and bases serve every channel; the targets are
-  // the few lines of one channel's planes around the tile's corners).
+  // Channel c of the feature gradient, dF_c[corner_k] += w_k G_c gate. The terms of a
+  // group (items with the same corners) are summed first, in the tile order: one
+  // read-modify-write per corner and group rather than per item.
   void scatter_channel(const BwdTile<T>& t, const T* Gc, T* dF) const {
-    const int64_t n = t.n, cap = t.cap;
-    const int64_t o0 = cog.o[0], o1 = cog.o[1], o2 = cog.o[2], o3 = cog.o[3], o4 = cog.o[4],
-                  o5 = cog.o[5], o6 = cog.o[6], o7 = cog.o[7];
-    const T* w0 = t.w.data();
-    const T *w1 = w0 + cap, *w2 = w0 + 2 * cap, *w3 = w0 + 3 * cap, *w4 = w0 + 4 * cap;
-    const T *w5 = w0 + 5 * cap, *w6 = w0 + 6 * cap, *w7 = w0 + 7 * cap;
-    for (int64_t i = 0; i < n; ++i) {
-      const T v = Gc[t.goff[static_cast<size_t>(i)]] * t.gate[static_cast<size_t>(i)];
-      const unsigned m = t.slab_mask[static_cast<size_t>(i)];
-      const int64_t b = t.gfb[static_cast<size_t>(i)];  // corner 0 may be outside
-      if (m == 0xFFu) {
-        dF[b + o0] += w0[i] * v;
-        dF[b + o1] += w1[i] * v;
-        dF[b + o2] += w2[i] * v;
-        dF[b + o3] += w3[i] * v;
-        dF[b + o4] += w4[i] * v;
-        dF[b + o5] += w5[i] * v;
-        dF[b + o6] += w6[i] * v;
-        dF[b + o7] += w7[i] * v;
-        continue;
+    typedef T V8 __attribute__((vector_size(8 * sizeof(T))));  // the 8 corner terms
+    const int64_t* o = cog.o;
+    for (int64_t gi = 0; gi < t.ngroup; ++gi) {
+      const int64_t i0 = t.group_start[static_cast<size_t>(gi)];
+      const int64_t i1 = t.group_start[static_cast<size_t>(gi) + 1];
+      V8 acc = {};  // a register: no round trip through the stack per group
+      for (int64_t i = i0; i < i1; ++i) {
+        const T v = Gc[t.goff[static_cast<size_t>(i)]] * t.gate[static_cast<size_t>(i)];
+        V8 wi;
+        std::memcpy(&wi, t.w.data() + 8 * i, sizeof(V8));
+        acc += wi * v;
       }
-      for (int k = 0; k < 8; ++k)
-        if (m >> k & 1u) dF[b + cog.o[k]] += w0[k * cap + i] * v;
+      const unsigned m = t.slab_mask[static_cast<size_t>(i0)];
+      const int64_t b = t.gfb[static_cast<size_t>(i0)];  // corner 0 may be outside
+      if (m == 0xFFu) {
+        for (int k = 0; k < 8; ++k) dF[b + o[k]] += acc[k];
+      } else {
+        for (int k = 0; k < 8; ++k)
+          if (m >> k & 1u) dF[b + o[k]] += acc[k];
+      }
     }
   }
 
-  // Channel by channel over the tile: with_dot, dot_i = sum_c G_c out_c (summed in
-  // channel order); with `scatter`, the channel-strided feature gradient. G_c and
-  // out_c are read as the tile's runs (the next channel's prefetched meanwhile).
+  // Channel by channel over the tile (channel-strided G, out, dF). with_dot:
+  // dot_i = sum_c G_c out_c (summed in channel order), run by run (G_c and out_c
+  // are contiguous along a run; the same run kAhead channels on is prefetched
+  // meanwhile). scatter: the feature gradient (scatter_channel); the tile's weights
+  // and bases serve every channel, and one channel's targets are the few lines of
+  // its planes around the tile's corners.
   void channel_pass(BwdTile<T>& t, bool with_dot, bool scatter) const {
-    const int64_t n = t.n;
+    constexpr int64_t kAhead = 2;
+    const int64_t C = a.C, gsc = gr.g.stride[1], osc = with_dot ? gr.out->stride[1] : 0;
     T* dot = t.coef.data();
-    if (with_dot) std::fill(dot, dot + n, T(0));
-    const bool runs = gr.g.stride[4] == 1 && (!with_dot || gr.out->stride[4] == 1);
-    if (runs) t.find_runs(with_dot);
-    for (int64_t c = 0; c < a.C; ++c) {
-      if (runs && c + 1 < a.C) prefetch_channel(t, c + 1, with_dot);
-      const T* Gc = gr.g.data + c * gr.g.stride[1];
-      if (with_dot) {
-        const T* Oc = gr.out->data + c * gr.out->stride[1];
-        for (int64_t i = 0; i < n; ++i)
-          dot[i] += Gc[t.goff[static_cast<size_t>(i)]] * Oc[t.ooff[static_cast<size_t>(i)]];
+    if (with_dot) std::fill(dot, dot + t.n, T(0));
+    // Runs need unit strides along x; otherwise every run is one item.
+    t.find_runs(with_dot, gr.g.stride[4] == 1 && (!with_dot || gr.out->stride[4] == 1));
+    if (scatter) t.find_groups();
+    for (int64_t c = 0; c < C; ++c) {
+      const T* Gc = gr.g.data + c * gsc;
+      const T* Oc = with_dot ? gr.out->data + c * osc : nullptr;
+      const bool ahead = c + kAhead < C;
+      for (int64_t r = 0; r < t.nrun; ++r) {
+        const int64_t i0 = t.run_start[static_cast<size_t>(r)], len = t.run_len[static_cast<size_t>(r)];
+        const T* gp = Gc + t.goff[static_cast<size_t>(i0)];
+        const T* op = with_dot ? Oc + t.ooff[static_cast<size_t>(i0)] : nullptr;
+        if (ahead) {
+          prefetch_run(gp + kAhead * gsc, len);
+          if (with_dot) prefetch_run(op + kAhead * osc, len);
+        }
+        if (with_dot) {
+          T* d = dot + i0;
+#pragma omp simd
+          for (int64_t j = 0; j < len; ++j) d[j] += gp[j] * op[j];
+        }
       }
       if (scatter) scatter_channel(t, Gc, gr.gfeat->data + c * gr.gfeat->stride[1]);
     }
   }
 
   void density_grad(BwdTile<T>& t) const {
-    const int64_t n = t.n, cap = t.cap;
+    const int64_t n = t.n;
     T* dot = t.coef.data();
     T* gd = gr.gden->data;
     for (int64_t i = 0; i < n; ++i) {
@@ -971,13 +984,13 @@ struct Backward {
       const unsigned m = t.slab_mask[static_cast<size_t>(i)];
       const int64_t base = t.gdb[static_cast<size_t>(i)];
       for (int k = 0; k < 8; ++k)
-        if (m >> k & 1u) gd[base + cod.o[k]] += t.w[static_cast<size_t>(k * cap + i)] * coef;
+        if (m >> k & 1u) gd[base + cod.o[k]] += t.w[static_cast<size_t>(8 * i + k)] * coef;
     }
   }
 
   // Vector-over-C scatter into a gradient with unit channel stride.
   void feature_grad(const BwdTile<T>& t, T* dst, T* gv) const {
-    const int64_t C = a.C, cap = t.cap;
+    const int64_t C = a.C;
     for (int64_t i = 0; i < t.n; ++i) {
       const T* gp = t.gbuf.data() + i * C;
       const T g = t.gate[static_cast<size_t>(i)];
@@ -987,7 +1000,7 @@ struct Backward {
       const int64_t base = t.gfb[static_cast<size_t>(i)];  // corner 0 may be outside
       for (int k = 0; k < 8; ++k) {
         if (!(m >> k & 1u)) continue;
-        const T wk = t.w[static_cast<size_t>(k * cap + i)];
+        const T wk = t.w[static_cast<size_t>(8 * i + k)];
         T* q = dst + (base + cog.o[k]);
 #pragma omp simd
         for (int64_t c = 0; c < C; ++c) q[c] += wk * gv[c];
