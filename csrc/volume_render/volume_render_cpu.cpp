@@ -172,9 +172,9 @@ struct Planes {
 // starting at column w0: the ray march runs front to back over the D planes
 // with the whole per-pixel state in simd registers. Each plane reads half a
 // cache line of every input stream, and the next group reads the other half
-// from L1. (Measured here: software prefetching does not help this order, and
-// tiles of wider runs with the state kept in L1 between blocks of planes are
-// slower.)
+// from L1. (Measured here: tiles of wider runs with the state kept in L1
+// between blocks of planes, two groups interleaved, and Estrin's scheme for
+// the exp series are no faster.)
 // kK is the number of value channels when known at compile time (their sums
 // then stay in registers), -1 otherwise.
 //
@@ -190,6 +190,7 @@ void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& 
   const int64_t D = in.D, K = kK >= 0 ? kK : in.K;
   const T inv_beta = kSdfMode ? T(1) / in.beta : T(0);
   const T cutoff = static_cast<T>(Cutoff<T>::value);
+  constexpr int64_t kAhead = 128 / sizeof(T);  // two cache lines
 
   V local_acc[kK > 0 ? kK : 1];
   V* acc = kK >= 0 ? local_acc : acc_buf;
@@ -213,6 +214,10 @@ void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& 
     // log-transmittance passed the cutoff, so kstop is set), all later
     // weights are exactly 0.
     if (!simd::any(Tr != T(0))) break;
+    // The next-but-one group's run of each stream, into L2: too many streams
+    // (D planes x (K + 1)) for the hardware prefetcher; 2x at the KITTI size.
+    __builtin_prefetch(f + kAhead, 0, 2);
+    for (int64_t c = 0; c < K; ++c) __builtin_prefetch(v0 + c * vc + kAhead, 0, 2);
     const V s = simd::load_n<kFull>(f, n);
     V sigma;
     if constexpr (kSdfMode) {
