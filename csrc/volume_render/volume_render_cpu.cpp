@@ -213,7 +213,7 @@ void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& 
     // Early ray termination: once every ray of the group has T == 0 (its
     // log-transmittance passed the cutoff, so kstop is set), all later
     // weights are exactly 0.
-    if (!simd::any(Tr != T(0))) break;
+    if ((d & 1) == 0 && !simd::any(Tr != T(0))) break;  // every other plane: cheaper
     // The next-but-one group's run of each stream, into L2: too many streams
     // (D planes x (K + 1)) for the hardware prefetcher; 2x at the KITTI size.
     __builtin_prefetch(f + kAhead, 0, 2);
@@ -238,7 +238,7 @@ void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& 
     const V err = (P - (Pn - bb)) - (ntau + bb);
     live &= ~(Pn > cutoff);
     kst -= live;
-    P = live ? Pn : P;
+    P -= vmath::bit_cast<V>(vmath::bit_cast<M>(ntau) & live);  // Pn while live, else P
     Pc += vmath::bit_cast<V>(vmath::bit_cast<M>(err) & live);
     Tr *= ex.exp;  // flushes to 0 below the smallest normal (FTZ)
   }
