@@ -22,7 +22,8 @@ def _flag(name: str) -> bool:
 
 
 def compile_args() -> tuple[list[str], list[str], list[tuple[str, str]]]:
-    cflags = ["-std=c++17", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wextra"]
+    cflags = ["-std=c++17", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wextra",
+              "-Wno-psabi"]  # simd.h vectors pass only between functions of one file
     lflags = ["-fopenmp"]
     macros: list[tuple[str, str]] = []
     debug = _flag("MONONERD_DEBUG") or _flag("MONONERD_ASAN")
