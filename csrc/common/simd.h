@@ -96,9 +96,7 @@ inline V max(const V& a, const V& b) {
 // else of if_pos: the sign bit is the blend mask on x86, no comparison needed.
 template <typename V>
 inline V select_sign(const V& s, const V& if_neg, const V& if_pos) {
-  using I = std::conditional_t<sizeof(s[0]) == 4, int32_t, int64_t>;
-  typedef I M __attribute__((vector_size(sizeof(V))));
-  M bits;
+  Mask<std::remove_cv_t<std::remove_reference_t<decltype(s[0])>>> bits;
   std::memcpy(&bits, &s, sizeof(bits));
   return bits < 0 ? if_neg : if_pos;
 }

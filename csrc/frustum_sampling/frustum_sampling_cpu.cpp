@@ -31,6 +31,7 @@
 
 #include "common/array.h"
 #include "common/parallel.h"
+#include "common/prefetch.h"
 #include "common/vmath.h"
 
 namespace mononerd {
@@ -791,14 +792,6 @@ struct BwdWork {
   BwdWork(int64_t cap, int64_t nx, int64_t C, int64_t gbuf_channels)
       : tile(cap, gbuf_channels), rows(nx), gv(static_cast<size_t>(C)) {}
 };
-
-// Prefetch the lines of p[0 .. len) (a run of one channel plane).
-template <typename T>
-inline void prefetch_run(const T* p, int64_t len) {
-  constexpr int64_t kLine = 64 / static_cast<int64_t>(sizeof(T));
-  for (int64_t k = 0; k < len; k += kLine) __builtin_prefetch(p + k);
-  __builtin_prefetch(p + len - 1);
-}
 
 template <typename T>
 struct Backward {

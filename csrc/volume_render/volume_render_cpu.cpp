@@ -1,8 +1,9 @@
 // CPU kernels of the fused volume rendering op; the math is in volume_render.h.
 //
-// Work split: one task per image row (b, h), processed in tiles of kTile
-// pixels along W so that the per-pixel state lives in L1 and the inner loops
-// run over unit-stride memory (auto-vectorised with `omp simd`).
+// Work split: one task per image row (b, h). The forward marches groups of
+// simd::kLanes pixels with their state in registers (forward_group); the
+// backward works on tiles of kTile pixels along W, with the per-pixel state in
+// L1 and inner loops over unit-stride memory (auto-vectorised with `omp simd`).
 #include "volume_render/volume_render.h"
 
 #include <pybind11/numpy.h>
@@ -16,28 +17,15 @@
 
 #include "common/array.h"
 #include "common/parallel.h"
+#include "common/prefetch.h"
 #include "common/vmath.h"
 
 namespace mononerd {
 namespace volume_render {
 namespace {
 
-constexpr int64_t kTile = 320;  // pixels per tile: one KITTI feature row
-constexpr int64_t kPrefetch = 6;  // planes ahead
-
-// Each plane of a tile is a short run of cache lines far from the previous
-// plane's, too short for the hardware prefetcher: ask for it ahead of time.
-template <typename T>
-inline void prefetch_run(const T* p, int64_t n) {
-  constexpr int64_t kLine = 64 / static_cast<int64_t>(sizeof(T));
-  for (int64_t i = 0; i < n; i += kLine) __builtin_prefetch(p + i);
-}
-
-template <typename T>
-inline void prefetch_run_for_write(T* p, int64_t n) {
-  constexpr int64_t kLine = 64 / static_cast<int64_t>(sizeof(T));
-  for (int64_t i = 0; i < n; i += kLine) __builtin_prefetch(p + i, 1);
-}
+constexpr int64_t kTile = 320;    // backward: pixels per tile (one KITTI feature row)
+constexpr int64_t kPrefetch = 6;  // backward: planes ahead
 
 // sigma(s) and its derivatives for the SDF mode (Laplace CDF, Eq. 3/4), for a
 // scalar or a simd vector V of samples.
@@ -296,6 +284,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
   std::vector<double> beta_rows(static_cast<size_t>(B * H), 0.0);
   parallel_for(B * H, num_threads, [&](int64_t row) {
     const int64_t b = row / H, h = row % H;
+    const Planes<T> planes(in, b);
     const int64_t Kg = g_values ? K : 0;
     std::vector<T> gv(static_cast<size_t>(std::max<int64_t>(Kg, 1) * kTile));
     // P_{k+1} as an unevaluated float pair hi + lo (exact replay of the
@@ -354,14 +343,14 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
           const int64_t dp = d - kPrefetch;
           prefetch_run(in.field.ptr(b, dp, h, w0), n);
           for (int64_t c = 0; c < Kg; ++c) prefetch_run(in.values->ptr(b, c, dp, h, w0), n);
-          prefetch_run_for_write(grad_field.ptr(b, dp, h, w0), n);
+          prefetch_run<true>(grad_field.ptr(b, dp, h, w0), n);
           if (grad_values) {
             for (int64_t c = 0; c < K; ++c)
-              prefetch_run_for_write(grad_values->ptr(b, c, dp, h, w0), n);
+              prefetch_run<true>(grad_values->ptr(b, c, dp, h, w0), n);
           }
         }
-        const T t0 = in.t(b, d), t1 = in.t(b, d + 1);
-        const T dt = t1 - t0, mid = T(0.5) * (t0 + t1);
+        const T dt = -planes.neg_dt[static_cast<size_t>(d)];  // exact: as the forward's
+        const T mid = planes.mid[static_cast<size_t>(d)];
         // e_k = dL/dw_k: everything the weight of this sample feeds.
         const T* gw = g_weights ? g_weights->ptr(b, d, h, w0) : nullptr;
         for (int64_t w = 0; w < n; ++w) e[w] = gOt[w] + gD[w] * mid;
