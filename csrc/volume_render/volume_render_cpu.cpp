@@ -284,7 +284,6 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
   std::vector<double> beta_rows(static_cast<size_t>(B * H), 0.0);
   parallel_for(B * H, num_threads, [&](int64_t row) {
     const int64_t b = row / H, h = row % H;
-    const Planes<T> planes(in, b);
     const int64_t Kg = g_values ? K : 0;
     std::vector<T> gv(static_cast<size_t>(std::max<int64_t>(Kg, 1) * kTile));
     // P_{k+1} as an unevaluated float pair hi + lo (exact replay of the
@@ -349,8 +348,10 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
               prefetch_run<true>(grad_values->ptr(b, c, dp, h, w0), n);
           }
         }
-        const T dt = -planes.neg_dt[static_cast<size_t>(d)];  // exact: as the forward's
-        const T mid = planes.mid[static_cast<size_t>(d)];
+        // The same dt and mid as Planes gives the forward (reading them from a
+        // Planes here measured ~10% slower: it changes how this loop vectorises).
+        const T t0 = in.t(b, d), t1 = in.t(b, d + 1);
+        const T dt = t1 - t0, mid = T(0.5) * (t0 + t1);
         // e_k = dL/dw_k: everything the weight of this sample feeds.
         const T* gw = g_weights ? g_weights->ptr(b, d, h, w0) : nullptr;
         for (int64_t w = 0; w < n; ++w) e[w] = gOt[w] + gD[w] * mid;
