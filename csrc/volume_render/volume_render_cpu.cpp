@@ -349,7 +349,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
           }
         }
         // The same dt and mid as Planes gives the forward (reading them from a
-        // Planes here measured ~10% slower: it changes how this loop vectorises).
+        // Planes here measured ~10% slower).
         const T t0 = in.t(b, d), t1 = in.t(b, d + 1);
         const T dt = t1 - t0, mid = T(0.5) * (t0 + t1);
         // e_k = dL/dw_k: everything the weight of this sample feeds.
