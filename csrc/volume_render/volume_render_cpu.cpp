@@ -13,6 +13,7 @@
 #include <algorithm>
 #include <limits>
 #include <optional>
+#include <type_traits>
 #include <vector>
 
 #include "common/array.h"
@@ -160,21 +161,24 @@ struct Planes {
 // starting at column w0: the ray march runs front to back over the D planes
 // with the whole per-pixel state in simd registers. Each plane reads half a
 // cache line of every input stream, and the next group reads the other half
-// from L1. (Measured here: tiles of wider runs with the state kept in L1
-// between blocks of planes, two groups interleaved, and Estrin's scheme for
-// the exp series are no faster.)
-// kK is the number of value channels when known at compile time (their sums
-// then stay in registers), -1 otherwise.
+// from L1. kK is the number of value channels when known at compile time
+// (their sums then stay in registers), -1 otherwise.
 //
-// Per plane: tau = sigma (t_{k+1} - t_k) ray_norm, exp(-tau) and expm1(-tau)
-// from one range reduction, w = T (-expm1(-tau)), T <- T exp(-tau), and the
+// The planes go in blocks of kBlock. Pass 1 of a block computes -tau =
+// -sigma (t_{k+1} - t_k) ray_norm of all its planes, which does not depend on
+// the ray state; pass 2 marches through them: exp(-tau) and expm1(-tau) from
+// one range reduction, w = T (-expm1(-tau)), T <- T exp(-tau), and the
 // compensated sum P + Pc of tau while the ray is live (P <= CUTOFF so far);
 // P and Pc then freeze at P_kstop, and kstop counts the live planes.
+// Splitting the two exps of a sample into separate passes shortens the
+// dependency chain each loop iteration carries, so that more iterations
+// overlap in the out-of-order window (one fused loop ran ~1.6x slower here).
 template <typename T, bool kSdfMode, int kK, bool kFull>
 void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& planes,
                    int64_t b, int64_t h, int64_t w0, int n, simd::Vec<T>* acc_buf) {
   using V = simd::Vec<T>;
   using M = simd::Mask<T>;
+  constexpr int kBlock = 8;
   const int64_t D = in.D, K = kK >= 0 ? kK : in.K;
   const T inv_beta = kSdfMode ? T(1) / in.beta : T(0);
   const T cutoff = static_cast<T>(Cutoff<T>::value);
@@ -189,48 +193,66 @@ void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& 
   M kst{};                          // live planes so far: kstop at the end
   const V rn = simd::load_n<kFull>(in.ray_norm.ptr(b, h, w0), n);
 
-  const T* f = in.field.ptr(b, 0, h, w0);
   const int64_t fd = in.field.stride[1];
-  const T* v0 = in.values ? in.values->ptr(b, 0, 0, h, w0) : nullptr;
   const int64_t vc = in.values ? in.values->stride[1] : 0;
   const int64_t vd = in.values ? in.values->stride[2] : 0;
-  T* wp = out.weights ? out.weights->ptr(b, 0, h, w0) : nullptr;
   const int64_t wd = out.weights ? out.weights->stride[1] : 0;
-  int64_t d = 0;
-  for (; d < D; ++d, f += fd, v0 += vd, wp += wd) {
+  const T* f = in.field.ptr(b, 0, h, w0);
+  const T* v0 = in.values ? in.values->ptr(b, 0, 0, h, w0) : nullptr;
+  T* wp = out.weights ? out.weights->ptr(b, 0, h, w0) : nullptr;
+  V ntau[kBlock];
+
+  // The planes d0 .. d0 + nb - 1 (nb: an int, or a compile-time constant for
+  // the full blocks, whose loops then unroll).
+  auto block = [&](int64_t d0, auto nb) {
+    for (int j = 0; j < nb; ++j) {
+      const T* fj = f + (d0 + j) * fd;
+      // The next-but-one group's run of each stream, into L2: too many
+      // streams (D planes x (K + 1)) for the hardware prefetcher.
+      __builtin_prefetch(fj + kAhead, 0, 2);
+      const V s = simd::load_n<kFull>(fj, n);
+      V sigma;
+      if constexpr (kSdfMode) {
+        sigma = laplace_sigma(s, inv_beta);
+      } else {
+        sigma = s;
+      }
+      ntau[j] = sigma * (planes.neg_dt[static_cast<size_t>(d0 + j)] * rn);
+    }
+    for (int j = 0; j < nb; ++j) {
+      const int64_t d = d0 + j;
+      const T* vj = v0 + d * vd;
+      for (int64_t c = 0; c < K; ++c) __builtin_prefetch(vj + c * vc + kAhead, 0, 2);
+      const auto ex = attenuation<kSdfMode>(ntau[j]);  // exp(-tau), expm1(-tau)
+      const V nw = Tr * ex.expm1;                      // -w
+      if (wp) simd::store_n<kFull>(wp + d * wd, -nw, n);
+      op -= nw;
+      dep -= nw * planes.mid[static_cast<size_t>(d)];
+      for (int64_t c = 0; c < K; ++c) acc[c] -= nw * simd::load_n<kFull>(vj + c * vc, n);
+      // TwoSum: Pn + err == P + tau exactly; the errors are summed apart.
+      const V Pn = P - ntau[j];
+      const V bb = Pn - P;
+      const V err = (P - (Pn - bb)) - (ntau[j] + bb);
+      live &= ~(Pn > cutoff);
+      kst -= live;
+      P -= vmath::bit_cast<V>(vmath::bit_cast<M>(ntau[j]) & live);  // Pn while live, else P
+      Pc += vmath::bit_cast<V>(vmath::bit_cast<M>(err) & live);
+      Tr *= ex.exp;  // flushes to 0 below the smallest normal (FTZ)
+    }
+  };
+  int64_t d0 = 0;
+  for (; d0 < D; d0 += kBlock) {
     // Early ray termination: once every ray of the group has T == 0 (its
     // log-transmittance passed the cutoff, so kstop is set), all later
     // weights are exactly 0.
-    if ((d & 1) == 0 && !simd::any(Tr != T(0))) break;  // every other plane: cheaper
-    // The next-but-one group's run of each stream, into L2: too many streams
-    // (D planes x (K + 1)) for the hardware prefetcher; 2x at the KITTI size.
-    __builtin_prefetch(f + kAhead, 0, 2);
-    for (int64_t c = 0; c < K; ++c) __builtin_prefetch(v0 + c * vc + kAhead, 0, 2);
-    const V s = simd::load_n<kFull>(f, n);
-    V sigma;
-    if constexpr (kSdfMode) {
-      sigma = laplace_sigma(s, inv_beta);
+    if (!simd::any(Tr != T(0))) break;
+    if (D - d0 >= kBlock) {
+      block(d0, std::integral_constant<int, kBlock>{});
     } else {
-      sigma = s;
+      block(d0, static_cast<int>(D - d0));
     }
-    const V ntau = sigma * (planes.neg_dt[static_cast<size_t>(d)] * rn);  // -tau
-    const auto ex = attenuation<kSdfMode>(ntau);  // exp(-tau), expm1(-tau)
-    const V nw = Tr * ex.expm1;                   // -w
-    if (wp) simd::store_n<kFull>(wp, -nw, n);
-    op -= nw;
-    dep -= nw * planes.mid[static_cast<size_t>(d)];
-    for (int64_t c = 0; c < K; ++c) acc[c] -= nw * simd::load_n<kFull>(v0 + c * vc, n);
-    // TwoSum: Pn + err == P + tau exactly; the errors are summed apart.
-    const V Pn = P - ntau;
-    const V bb = Pn - P;
-    const V err = (P - (Pn - bb)) - (ntau + bb);
-    live &= ~(Pn > cutoff);
-    kst -= live;
-    P -= vmath::bit_cast<V>(vmath::bit_cast<M>(ntau) & live);  // Pn while live, else P
-    Pc += vmath::bit_cast<V>(vmath::bit_cast<M>(err) & live);
-    Tr *= ex.exp;  // flushes to 0 below the smallest normal (FTZ)
   }
-  for (; wp && d < D; ++d, wp += wd) simd::store_n<kFull>(wp, V{}, n);
+  for (int64_t d = d0; wp && d < D; ++d) simd::store_n<kFull>(wp + d * wd, V{}, n);
 
   const T bgd = in.bg_depth(b);
   const V rest = T(1) - op;
