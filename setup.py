@@ -3,8 +3,15 @@
 The extension uses pybind11 only: no torch headers, no ABI tie to a torch
 version. Tensors cross the boundary as zero-copy NumPy views.
 
+On x86-64 the kernels are built twice from the same sources: ``mononerd._C``
+for the portable baseline (AVX2 + FMA) and ``mononerd._C_avx512`` with
+AVX-512 (F, VL, DQ, BW; 16-lane float vectors in csrc/common/simd.h).
+``mononerd.ops`` loads the AVX-512 module only when the CPU and the OS support
+it (asked through the baseline module), else the baseline; MONONERD_ISA=avx2
+at run time forces the baseline.
+
 Environment switches:
-  MONONERD_NATIVE=1   compile with -march=native instead of the portable baseline
+  MONONERD_NATIVE=1   one module, compiled with -march=native instead of the portable baseline
   MONONERD_DEBUG=1    -O1 -g, bounds checks in the kernels (MONONERD_DEBUG macro)
   MONONERD_ASAN=1     AddressSanitizer + UBSan (implies MONONERD_DEBUG)
 """
@@ -13,12 +20,16 @@ import glob
 import os
 import platform
 
-from pybind11.setup_helpers import Pybind11Extension, build_ext
+from pybind11.setup_helpers import ParallelCompile, Pybind11Extension, build_ext
 from setuptools import setup
 
 
 def _flag(name: str) -> bool:
     return os.environ.get(name, "0").lower() in ("1", "true", "yes", "on")
+
+
+X86_64 = platform.machine().lower() in ("x86_64", "amd64")
+AVX512 = ["-mavx512f", "-mavx512vl", "-mavx512dq", "-mavx512bw"]  # x86-64-v4
 
 
 def compile_args() -> tuple[list[str], list[str], list[tuple[str, str]]]:
@@ -38,21 +49,42 @@ def compile_args() -> tuple[list[str], list[str], list[tuple[str, str]]]:
         lflags += san
     if _flag("MONONERD_NATIVE"):
         cflags.append("-march=native")
-    elif platform.machine().lower() in ("x86_64", "amd64"):
+    elif X86_64:
         # Portable SIMD baseline: every x86-64 CPU since 2013 (Haswell / Zen).
         cflags += ["-mavx2", "-mfma"]
     return cflags, lflags, macros
 
 
-cflags, lflags, macros = compile_args()
-ext = Pybind11Extension(
-    "mononerd._C",
-    sorted(glob.glob("csrc/**/*.cpp", recursive=True)),
-    include_dirs=["csrc"],
-    extra_compile_args=cflags,
-    extra_link_args=lflags,
-    define_macros=macros,
-    cxx_std=17,
-)
+def extension(name: str, extra_cflags: list[str]) -> Pybind11Extension:
+    """The kernels as the module mononerd.<name> (PYBIND11_MODULE takes its name from a macro)."""
+    cflags, lflags, macros = compile_args()
+    return Pybind11Extension(
+        f"mononerd.{name}",
+        sorted(glob.glob("csrc/**/*.cpp", recursive=True)),
+        include_dirs=["csrc"],
+        extra_compile_args=cflags + extra_cflags,
+        extra_link_args=lflags,
+        define_macros=macros + [("MONONERD_MODULE", name)],
+        cxx_std=17,
+    )
 
-setup(ext_modules=[ext], cmdclass={"build_ext": build_ext})
+
+ext_modules = [extension("_C", [])]
+if X86_64 and not _flag("MONONERD_NATIVE"):
+    ext_modules.append(extension("_C_avx512", AVX512))
+
+class BuildExt(build_ext):
+    """build_ext with one temporary folder per module: the modules compile the
+    same sources with different flags, so their object files must not mix."""
+
+    def build_extension(self, ext):
+        base = self.build_temp
+        self.build_temp = os.path.join(base, ext.name)
+        try:
+            super().build_extension(ext)
+        finally:
+            self.build_temp = base
+
+
+ParallelCompile("MONONERD_BUILD_JOBS", default=0).install()  # default: one job per core
+setup(ext_modules=ext_modules, cmdclass={"build_ext": BuildExt})

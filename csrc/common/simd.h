@@ -15,6 +15,15 @@
 #include <immintrin.h>
 #endif
 
+// Bytes per vector: one AVX-512 register where the build targets it, else 32.
+#if !defined(MONONERD_SIMD_BYTES)
+#if defined(__AVX512F__)
+#define MONONERD_SIMD_BYTES 64
+#else
+#define MONONERD_SIMD_BYTES 32
+#endif
+#endif
+
 namespace mononerd {
 namespace simd {
 
@@ -23,14 +32,14 @@ struct Traits;
 
 template <>
 struct Traits<float> {
-  typedef float V __attribute__((vector_size(32)));
-  typedef int32_t I __attribute__((vector_size(32)));
+  typedef float V __attribute__((vector_size(MONONERD_SIMD_BYTES)));
+  typedef int32_t I __attribute__((vector_size(MONONERD_SIMD_BYTES)));
 };
 
 template <>
 struct Traits<double> {
-  typedef double V __attribute__((vector_size(32)));
-  typedef int64_t I __attribute__((vector_size(32)));
+  typedef double V __attribute__((vector_size(MONONERD_SIMD_BYTES)));
+  typedef int64_t I __attribute__((vector_size(MONONERD_SIMD_BYTES)));
 };
 
 template <typename T>
@@ -38,7 +47,7 @@ using Vec = typename Traits<T>::V;  // lanes of T
 template <typename T>
 using Mask = typename Traits<T>::I;  // lane masks / integer lanes of the same width
 template <typename T>
-constexpr int kLanes = static_cast<int>(32 / sizeof(T));
+constexpr int kLanes = static_cast<int>(MONONERD_SIMD_BYTES / sizeof(T));
 
 template <typename T>
 inline Vec<T> splat(T x) {
@@ -101,7 +110,7 @@ inline V select_sign(const V& s, const V& if_neg, const V& if_pos) {
   return bits < 0 ? if_neg : if_pos;
 }
 
-#if defined(__AVX__)
+#if defined(__AVX__) && MONONERD_SIMD_BYTES == 32
 template <>
 inline Vec<float> max(const Vec<float>& a, const Vec<float>& b) {
   return _mm256_max_ps(a, b);
@@ -125,7 +134,11 @@ inline Vec<double> select_sign(const Vec<double>& s, const Vec<double>& if_neg,
 // True if any lane of the mask is set.
 template <typename M>
 inline bool any(const M& m) {
-#if defined(__AVX__)
+#if defined(__AVX512F__) && MONONERD_SIMD_BYTES == 64
+  __m512i x;
+  std::memcpy(&x, &m, sizeof(x));
+  return _mm512_test_epi32_mask(x, x) != 0;
+#elif defined(__AVX__) && MONONERD_SIMD_BYTES == 32
   __m256i x;
   std::memcpy(&x, &m, sizeof(x));
   return !_mm256_testz_si256(x, x);

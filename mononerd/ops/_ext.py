@@ -1,6 +1,7 @@
 """Backend discovery and the small plumbing every op shares.
 
-- ``backends()`` says what can run here: the compiled C++ module, Triton, CUDA.
+- ``backends()`` says what can run here: the compiled C++ module (and which
+  instruction set it uses), Triton, CUDA.
 - ``resolve_backend`` turns ``backend="auto"`` into a concrete one and checks
   that an explicit choice can run on the given device.
 - ``as_array`` hands a CPU tensor to the C++ kernels as a zero-copy NumPy view.
@@ -15,13 +16,38 @@ from typing import Any
 import numpy as np
 import torch
 
-try:
-    from mononerd import _C  # type: ignore[attr-defined]
+ISAS = ("auto", "avx2", "avx512")
 
-    _C_ERROR: str | None = None
-except ImportError as exc:  # pragma: no cover - depends on the build
-    _C = None
-    _C_ERROR = str(exc)
+
+def _load_cpp() -> tuple[Any, Any, str | None]:
+    """The C++ module to use, the baseline module, and the load error if any.
+
+    On x86-64 the kernels are built twice (see setup.py): ``mononerd._C`` for
+    the portable baseline and ``mononerd._C_avx512``. The AVX-512 module is
+    used when it was built and the baseline module reports that this CPU and
+    OS support it, unless ``MONONERD_ISA=avx2`` asks for the baseline.
+    """
+    choice = os.environ.get("MONONERD_ISA", "auto").strip().lower() or "auto"
+    if choice not in ISAS:
+        raise ImportError(f"MONONERD_ISA must be one of {ISAS}, got {choice!r}")
+    try:
+        from mononerd import _C as base  # type: ignore[attr-defined]
+    except ImportError as exc:  # pragma: no cover - depends on the build
+        return None, None, str(exc)
+    if choice == "avx2" or not base.cpu_has_avx512():
+        if choice == "avx512":
+            raise ImportError("MONONERD_ISA=avx512: this CPU or OS lacks AVX-512 F/VL/DQ/BW")
+        return base, base, None
+    try:
+        from mononerd import _C_avx512 as wide  # type: ignore[attr-defined]
+    except ImportError:
+        if choice == "avx512":
+            raise
+        return base, base, None  # not built (MONONERD_NATIVE=1, or not x86-64)
+    return wide, base, None
+
+
+_C, _C_BASE, _C_ERROR = _load_cpp()
 
 BACKENDS = ("auto", "torch", "cpp", "triton")
 
@@ -38,8 +64,9 @@ def triton_available() -> bool:
 def backends() -> dict[str, Any]:
     """What this installation can run.
 
-    Returns a dict with ``cpp`` (the compiled CPU module imports), ``cpp_debug``
-    (it was built with bounds checks), ``triton`` (Triton importable),
+    Returns a dict with ``cpp`` (the compiled CPU module imports), ``cpp_isa``
+    (the instruction set of the module in use: "avx512", "avx2", "neon" or
+    "generic"), ``cpp_debug`` (it was built with bounds checks), ``triton`` (Triton importable),
     ``triton_interpret`` (kernels run on the CPU interpreter), ``cuda`` (a CUDA
     device is visible), ``torch`` (version) and, if the C++ module failed to
     load, ``cpp_error``.
@@ -47,6 +74,7 @@ def backends() -> dict[str, Any]:
     info: dict[str, Any] = {
         "torch": torch.__version__,
         "cpp": _C is not None,
+        "cpp_isa": getattr(_C, "isa", None),
         "cpp_debug": bool(getattr(_C, "debug", False)) if _C is not None else False,
         "triton": triton_available(),
         "triton_interpret": triton_interpret(),
@@ -85,10 +113,26 @@ def resolve_backend(backend: str, device: torch.device, op: str) -> str:
 
 
 def ext() -> Any:
-    """The compiled module; raises if it is missing."""
+    """The compiled module in use; raises if it is missing."""
     if _C is None:
         raise RuntimeError(f"mononerd._C is not built: {_C_ERROR}")
     return _C
+
+
+def cpp_modules() -> dict[str, Any]:
+    """Every loadable build of the kernels on this machine, by instruction set."""
+    mods: dict[str, Any] = {}
+    for m in (_C_BASE, _C):
+        if m is not None:
+            mods[m.isa] = m
+    if _C_BASE is not None and "avx512" not in mods and _C_BASE.cpu_has_avx512():
+        try:
+            from mononerd import _C_avx512  # type: ignore[attr-defined]
+
+            mods["avx512"] = _C_avx512
+        except ImportError:
+            pass
+    return mods
 
 
 def as_array(x: torch.Tensor | None) -> np.ndarray | None:
