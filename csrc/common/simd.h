@@ -1,7 +1,9 @@
 // Fixed-width SIMD vectors on the GCC/Clang vector extensions: 32 bytes of
 // lanes (8 float or 4 double), which is one AVX2 register on x86-64 and two
-// NEON registers on aarch64; the compiler lowers the arithmetic, comparisons
-// (lane masks of all ones / zeros) and `mask ? a : b` selects to the target.
+// NEON registers on aarch64, or 64 bytes (16 float or 8 double) in the
+// AVX-512 build (mononerd._C_avx512, see setup.py). The compiler lowers the
+// arithmetic, comparisons (lane masks of all ones / zeros) and
+// `mask ? a : b` selects to the target.
 //
 // Kernels use these where the per-lane state of a loop must stay in registers
 // (auto-vectorised loops keep it in memory arrays instead).
@@ -15,7 +17,8 @@
 #include <immintrin.h>
 #endif
 
-// Bytes per vector: one AVX-512 register where the build targets it, else 32.
+// Bytes per vector: one AVX-512 register where the build targets it, else 32
+// (a build may also set it, e.g. -DMONONERD_SIMD_BYTES=32 with AVX-512).
 #if !defined(MONONERD_SIMD_BYTES)
 #if defined(__AVX512F__)
 #define MONONERD_SIMD_BYTES 64
@@ -109,6 +112,17 @@ inline V select_sign(const V& s, const V& if_neg, const V& if_pos) {
   std::memcpy(&bits, &s, sizeof(bits));
   return bits < 0 ? if_neg : if_pos;
 }
+
+#if defined(__AVX512F__) && MONONERD_SIMD_BYTES == 64
+template <>
+inline Vec<float> max(const Vec<float>& a, const Vec<float>& b) {
+  return _mm512_max_ps(a, b);
+}
+template <>
+inline Vec<double> max(const Vec<double>& a, const Vec<double>& b) {
+  return _mm512_max_pd(a, b);
+}
+#endif
 
 #if defined(__AVX__) && MONONERD_SIMD_BYTES == 32
 template <>
