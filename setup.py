@@ -61,6 +61,7 @@ def extension(name: str, extra_cflags: list[str]) -> Pybind11Extension:
     return Pybind11Extension(
         f"mononerd.{name}",
         sorted(glob.glob("csrc/**/*.cpp", recursive=True)),
+        depends=sorted(glob.glob("csrc/**/*.h", recursive=True)),  # rebuild on header edits
         include_dirs=["csrc"],
         extra_compile_args=cflags + extra_cflags,
         extra_link_args=lflags,

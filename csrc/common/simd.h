@@ -114,13 +114,15 @@ inline V select_sign(const V& s, const V& if_neg, const V& if_pos) {
 }
 
 #if defined(__AVX512F__) && MONONERD_SIMD_BYTES == 64
+// (The masked forms with every lane selected: GCC 12's _mm512_max_ps passes an
+// undefined vector that -O1 reports as maybe-uninitialized.)
 template <>
 inline Vec<float> max(const Vec<float>& a, const Vec<float>& b) {
-  return _mm512_max_ps(a, b);
+  return _mm512_mask_max_ps(a, static_cast<__mmask16>(0xFFFF), a, b);
 }
 template <>
 inline Vec<double> max(const Vec<double>& a, const Vec<double>& b) {
-  return _mm512_max_pd(a, b);
+  return _mm512_mask_max_pd(a, static_cast<__mmask8>(0xFF), a, b);
 }
 #endif
 

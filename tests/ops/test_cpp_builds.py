@@ -100,7 +100,7 @@ def test_volume_render_builds_agree_bitwise(with_module, dtype, sdf_mode, B, K, 
     for isa in MODULES:
         with_module(isa)
         results[isa] = render_all(case, sdf_mode)
-    ref = results.pop("avx2")
+    ref = results.pop(_ext._C_BASE.isa)
     for isa, got in results.items():
         for a, b in zip(got, ref):
             assert torch.equal(a, b), isa
@@ -128,7 +128,7 @@ def test_frustum_to_voxel_builds_agree(with_module, cl, C):
         out = frustum_to_voxel(a, proj, (9.0, 23.0), (2.0, 8.0), grid, density=b, backend="cpp")
         gout = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
         results[isa] = [out] + list(torch.autograd.grad(out, [a, b], gout))
-    ref = results.pop("avx2")
+    ref = results.pop(_ext._C_BASE.isa)
     for got in results.values():
         for a, b in zip(got, ref):
             torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
