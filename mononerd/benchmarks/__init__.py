@@ -152,8 +152,11 @@ def machine_summary() -> str:
                     break
     except OSError:
         pass
+    from mononerd.ops import backends
+
+    isa = backends().get("cpp_isa") or "none"
     return (f"commit {commit}, {cpu}, {torch.get_num_threads()} threads, "
-            f"torch {torch.__version__}")
+            f"torch {torch.__version__}, C++ kernels: {isa} build")
 
 
 def _fmt(v: Optional[float], unit: str) -> str:
