@@ -159,10 +159,11 @@ struct Planes {
 
 // The forward of one group of n <= kLanes adjacent pixels of row (b, h),
 // starting at column w0: the ray march runs front to back over the D planes
-// with the whole per-pixel state in simd registers. Each plane reads half a
-// cache line of every input stream, and the next group reads the other half
-// from L1. kK is the number of value channels when known at compile time
-// (their sums then stay in registers), -1 otherwise.
+// with the whole per-pixel state in simd registers. Each plane reads
+// kLanes * sizeof(T) bytes of every input stream: half a cache line (AVX2,
+// NEON; the next group reads the other half from L1) or a whole one (AVX-512).
+// kK is the number of value channels when known at compile time (their sums
+// then stay in registers), -1 otherwise.
 //
 // The planes go in blocks of kBlock. Pass 1 of a block computes -tau =
 // -sigma (t_{k+1} - t_k) ray_norm of all its planes, which does not depend on
@@ -172,7 +173,8 @@ struct Planes {
 // P and Pc then freeze at P_kstop, and kstop counts the live planes.
 // Splitting the two exps of a sample into separate passes shortens the
 // dependency chain each loop iteration carries, so that more iterations
-// overlap in the out-of-order window (one fused loop ran ~1.6x slower here).
+// overlap in the out-of-order window (one fused loop per plane ran 1.3x
+// slower here: AVX2, 2 threads, KITTI size).
 template <typename T, bool kSdfMode, int kK, bool kFull>
 void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& planes,
                    int64_t b, int64_t h, int64_t w0, int n, simd::Vec<T>* acc_buf) {
@@ -207,8 +209,8 @@ void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& 
   auto block = [&](int64_t d0, auto nb) {
     for (int j = 0; j < nb; ++j) {
       const T* fj = f + (d0 + j) * fd;
-      // The next-but-one group's run of each stream, into L2: too many
-      // streams (D planes x (K + 1)) for the hardware prefetcher.
+      // Two cache lines ahead of this group's run of each stream, into L2:
+      // too many streams (D planes x (K + 1)) for the hardware prefetcher.
       __builtin_prefetch(fj + kAhead, 0, 2);
       const V s = simd::load_n<kFull>(fj, n);
       V sigma;
@@ -242,9 +244,9 @@ void forward_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>& 
   };
   int64_t d0 = 0;
   for (; d0 < D; d0 += kBlock) {
-    // Early ray termination: once every ray of the group has T == 0 (its
-    // log-transmittance passed the cutoff, so kstop is set), all later
-    // weights are exactly 0.
+    // Early ray termination, checked once per block: once every ray of the
+    // group has T == 0 (its log-transmittance passed the cutoff, so kstop is
+    // set), all later weights are exactly 0.
     if (!simd::any(Tr != T(0))) break;
     if (D - d0 >= kBlock) {
       block(d0, std::integral_constant<int, kBlock>{});

@@ -71,6 +71,9 @@ def assert_parity(case, backend, tol=TOL32, ref_dtype=None, beta_tol=None, **kw)
     ``beta_tol`` loosens the check of dL/dbeta alone: it is one sum over every
     sample of terms of both signs, so its float32 rounding error relative to the
     (possibly much smaller) sum is not bounded by the tolerance of the others.
+    With a float64 reference, the bound is also at least 4x the error of the
+    float32 reference on the same case (its measure of how ill-conditioned the
+    sum is).
     """
     out, grads = render_and_grad(case, backend, **kw)
     ref_case = case
@@ -78,6 +81,9 @@ def assert_parity(case, backend, tol=TOL32, ref_dtype=None, beta_tol=None, **kw)
         ref_case = {k: (v.to(ref_dtype) if isinstance(v, torch.Tensor) else v)
                     for k, v in case.items()}
     ref, ref_grads = render_and_grad(ref_case, "torch", **kw)
+    if beta_tol is not None and ref_case is not case and kw.get("mode", "sdf") == "sdf":
+        _, own_grads = render_and_grad(case, "torch", **kw)
+        beta_tol = max(beta_tol, 4.0 * rel_err(own_grads[-1], ref_grads[-1]))
     for name, a, b in zip(out._fields, out, ref):
         assert (a is None) == (b is None), name
         if a is not None:
@@ -188,12 +194,15 @@ def test_small_shapes(backend, shape):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("K", [0, 1, 3, 4])
-def test_cpp_lane_groups(K, dtype):
-    """The cpp forward marches groups of 8 (float) / 4 (double) pixels with a
-    partial last group; K = 3 and K = 0 have their own code paths."""
+@pytest.mark.parametrize("D", [7, 8, 19])
+def test_cpp_lane_groups(D, K, dtype):
+    """The cpp forward marches groups of 8 (float) / 4 (double) pixels, 16 / 8 in the
+    AVX-512 build, with a partial last group, through blocks of 8 planes with a partial
+    last block; K = 3 and K = 0 have their own code paths."""
     tol = TOL32 if dtype == torch.float32 else 1e-10
-    for W in (1, 3, 4, 5, 7, 8, 9, 16, 17, 33):
-        case = make_case(B=2, K=max(K, 1), D=7, H=2, W=W, dtype=dtype, seed=W, surface=W % 2 == 1)
+    for W in (1, 3, 4, 5, 7, 8, 9, 15, 16, 17, 31, 33):
+        case = make_case(B=2, K=max(K, 1), D=D, H=2, W=W, dtype=dtype, seed=W + D,
+                         surface=W % 2 == 1)
         if K == 0:
             case["values"] = None
         assert_parity(case, "cpp", tol=tol, ref_dtype=torch.float64, beta_tol=1e-4)
