@@ -34,6 +34,8 @@ def _load_cpp() -> tuple[Any, Any, str | None]:
         from mononerd import _C as base  # type: ignore[attr-defined]
     except ImportError as exc:  # pragma: no cover - depends on the build
         return None, None, str(exc)
+    if base.isa == "avx512":  # MONONERD_NATIVE=1 on an AVX-512 machine: one module
+        return base, base, None
     if choice == "avx2" or not base.cpu_has_avx512():
         if choice == "avx512":
             raise ImportError("MONONERD_ISA=avx512: this CPU or OS lacks AVX-512 F/VL/DQ/BW")
