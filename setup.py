@@ -55,8 +55,11 @@ def compile_args() -> tuple[list[str], list[str], list[tuple[str, str]]]:
     return cflags, lflags, macros
 
 
-def extension(name: str, extra_cflags: list[str]) -> Pybind11Extension:
-    """The kernels as the module mononerd.<name> (PYBIND11_MODULE takes its name from a macro)."""
+def extension(name: str, extra_cflags: list[str], optional: bool = False) -> Pybind11Extension:
+    """The kernels as the module mononerd.<name> (PYBIND11_MODULE takes its name from a macro).
+
+    optional: a compile failure skips this module (with setuptools' warning) instead of
+    failing the install."""
     cflags, lflags, macros = compile_args()
     return Pybind11Extension(
         f"mononerd.{name}",
@@ -67,12 +70,15 @@ def extension(name: str, extra_cflags: list[str]) -> Pybind11Extension:
         extra_link_args=lflags,
         define_macros=macros + [("MONONERD_MODULE", name)],
         cxx_std=17,
+        optional=optional,
     )
 
 
 ext_modules = [extension("_C", [])]
 if X86_64 and not _flag("MONONERD_NATIVE"):
-    ext_modules.append(extension("_C_avx512", AVX512))
+    # optional: a toolchain without AVX-512 support still installs the baseline
+    ext_modules.append(extension("_C_avx512", AVX512, optional=True))
+
 
 class BuildExt(build_ext):
     """build_ext with one temporary folder per module: the modules compile the
