@@ -8,6 +8,7 @@ if nerfacc is not installed).
 
 from __future__ import annotations
 
+import itertools
 from typing import Callable, Optional
 
 import torch
@@ -112,11 +113,22 @@ def rows(quick: bool = False) -> list[Row]:
     grads_mb = sum(inp_g[k].numel() * 4 for k in ("values", "sdf")) / 2**20
     out.append(Row("volume_render", case, "peak extra memory, fwd+bwd", mem, "MB",
                    f"input gradients alone: {grads_mb:.1f} MB"))
-    # bandwidth: bytes the forward must move once, at the forward's measured time
+    # bandwidth: bytes the forward must move once, at the forward's measured time. As
+    # timed above, the 30 MB of inputs stay in the L3 cache between calls; the "cold"
+    # row cycles through 16 copies of them (480 MB, more than this VM's 300 MB L3), so
+    # that every call reads its inputs from DRAM, like the copy.
     B, K, D, H, W = (size[k] for k in ("B", "K", "D", "H", "W"))
     nbytes = 4 * (B * D * H * W * (K + 1) + B * H * W * (K + 3)) + 12 * B * H * W
-    bw = nbytes / (out[0].values["cpp"] * 1e-3) / 1e9
-    out.append(Row("volume_render", case, "cpp forward bandwidth",
-                   {"cpp": bw, "copy": copy_gbs, "cpp/copy %": 100 * bw / copy_gbs}, "GB/s",
-                   f"{nbytes / 1e6:.1f} MB moved once; copy measured just before"))
+    n_copies = 2 if quick else 16
+    copies = itertools.cycle([{k: v.clone() for k, v in inp.items()} for _ in range(n_copies)])
+    with torch.no_grad():
+        cold_ms = timeit(lambda: run_ours(next(copies), "cpp", False), repeat=2 * repeat) * 1e3
+    for metric, ms, note in (
+            ("cpp forward bandwidth", out[0].values["cpp"], "inputs in cache"),
+            ("cpp forward bandwidth, inputs from DRAM", cold_ms,
+             f"{n_copies} input copies in turn")):
+        bw = nbytes / (ms * 1e-3) / 1e9
+        out.append(Row("volume_render", case, metric,
+                       {"cpp": bw, "copy": copy_gbs, "cpp/copy %": 100 * bw / copy_gbs}, "GB/s",
+                       f"{nbytes / 1e6:.1f} MB moved once, {note}; copy measured before"))
     return out
