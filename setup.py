@@ -14,6 +14,7 @@ Environment switches:
   MONONERD_NATIVE=1   one module, compiled with -march=native instead of the portable baseline
   MONONERD_DEBUG=1    -O1 -g, bounds checks in the kernels (MONONERD_DEBUG macro)
   MONONERD_ASAN=1     AddressSanitizer + UBSan (implies MONONERD_DEBUG)
+  MONONERD_BUILD_JOBS=N  parallel compile jobs (default: one per core)
 """
 
 import glob

@@ -45,7 +45,7 @@ def _load_cpp() -> tuple[Any, Any, str | None]:
     except ImportError:
         if choice == "avx512":
             raise
-        return base, base, None  # not built (MONONERD_NATIVE=1, or not x86-64)
+        return base, base, None  # not built: the compiler could not (it is optional)
     return wide, base, None
 
 
