@@ -68,34 +68,30 @@ inline To bit_cast(const From& x) {
   return y;
 }
 
+// 1 / k! for k = 0 .. N in the lane type S (k! is exact in S for the N used).
+template <typename S, int N>
+struct InvFactorials {
+  S c[N + 1] = {};
+  constexpr InvFactorials() {
+    double f = 1.0;
+    for (int k = 0; k <= N; ++k) {
+      if (k > 1) f *= k;
+      c[k] = S(1) / S(f);
+    }
+  }
+};
+
 // exp(r) - 1 for |r| <= ln2/2, by Taylor series in Horner form (the terms
 // left out are below half an ulp: degree 7 for float, 13 for double).
 template <typename V>
 inline V expm1_reduced(V r) {
   using S = typename Lane<V>::S;
-  if constexpr (std::is_same_v<S, float>) {
-    V p = r * (1.0f / 5040.0f) + 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
-    p = p * r + 1.0f / 6.0f;
-    p = p * r + 0.5f;
-    p = p * r + 1.0f;
-    return p * r;
-  } else {
-    V p = r * (1.0 / 6227020800.0) + 1.0 / 479001600.0;
-    p = p * r + 1.0 / 39916800.0;
-    p = p * r + 1.0 / 3628800.0;
-    p = p * r + 1.0 / 362880.0;
-    p = p * r + 1.0 / 40320.0;
-    p = p * r + 1.0 / 5040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    return p * r;
-  }
+  constexpr int kDegree = std::is_same_v<S, float> ? 7 : 13;
+  static constexpr InvFactorials<S, kDegree> kInv{};
+  V p = r * kInv.c[kDegree] + kInv.c[kDegree - 1];
+#pragma GCC unroll 16
+  for (int k = kDegree - 2; k >= 1; --k) p = p * r + kInv.c[k];
+  return p * r;
 }
 
 // exp(x) and expm1(x) from one range reduction: x = n ln2 + r, |r| <= ln2/2,
