@@ -114,7 +114,7 @@ def rows(quick: bool = False) -> list[Row]:
     out.append(Row("volume_render", case, "peak extra memory, fwd+bwd", mem, "MB",
                    f"input gradients alone: {grads_mb:.1f} MB"))
     # bandwidth: bytes the forward must move once, at the forward's measured time. As
-    # timed above, the 30 MB of inputs stay in the L3 cache between calls; the "cold"
+    # timed above, the 30 MB of inputs stay in the L3 cache between calls; the DRAM
     # row cycles through 16 copies of them (480 MB, more than this VM's 300 MB L3), so
     # that every call reads its inputs from DRAM, like the copy.
     B, K, D, H, W = (size[k] for k in ("B", "K", "D", "H", "W"))
