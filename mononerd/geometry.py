@@ -423,8 +423,11 @@ def rect_intersection_paired(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
 
     Exact cases: identical rectangles give exactly ``length * width``; an area
     within a relative 1e-9 of ``min(|a|, |b|)`` is snapped to it and one below
-    1e-9 ``min(|a|, |b|)`` to 0 (touching rectangles give 0). Angles may be any
-    real number (``-pi`` and ``pi`` are the same rectangle).
+    1e-9 ``min(|a|, |b|)`` to 0 (touching rectangles give 0). Points within a
+    relative 1e-9 of the longest side from an edge count as on it, so edges
+    nearer to each other than that change the area by up to that distance times
+    the edge length. Angles may be any real number (``-pi`` and ``pi`` are the
+    same rectangle).
     """
     ra = np.asarray(ra, dtype=np.float64)
     rb = np.asarray(rb, dtype=np.float64)

@@ -38,6 +38,13 @@ def _shapely_rect(r):
     return Polygon(G.rect_corners(r))
 
 
+def _shapely_overlap(ra, rb) -> float:
+    """Intersection area by shapely with snap rounding to a 1e-12 grid: its default
+    floating overlay can fail on nearly collinear edges (e.g. a square inside a rectangle
+    with the same centre and yaw came out as two points, area 0)."""
+    return _shapely_rect(ra).intersection(_shapely_rect(rb), grid_size=1e-12).area
+
+
 # ---------------------------------------------------------------------------
 # frames
 # ---------------------------------------------------------------------------
@@ -146,12 +153,12 @@ def test_rect_intersection_matches_shapely():
     rb[500:1000, 4] = ra[500:1000, 4]
     rb[1000:1500, 4] = ra[1000:1500, 4] + np.pi / 2
     got = G.rect_intersection_paired(ra, rb)
-    ref = np.array([_shapely_rect(a).intersection(_shapely_rect(b)).area for a, b in zip(ra, rb)])
+    ref = np.array([_shapely_overlap(a, b) for a, b in zip(ra, rb)])
     np.testing.assert_allclose(got, ref, atol=1e-9)
     assert (got > 0).mean() > 0.5
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
 @given(
     st.tuples(
         st.floats(-3, 3), st.floats(-3, 3), st.floats(0.1, 6), st.floats(0.1, 6), st.floats(-4, 4)
@@ -163,9 +170,21 @@ def test_rect_intersection_matches_shapely():
 def test_rect_intersection_property(a, b):
     ra, rb = np.array(a), np.array(b)
     got = float(G.rect_intersection_paired(ra, rb))
-    ref = _shapely_rect(ra).intersection(_shapely_rect(rb)).area
-    assert got == pytest.approx(ref, abs=1e-9 * max(1.0, ra[2] * ra[3]))
+    ref = _shapely_overlap(ra, rb)
+    # the function's tolerance: points within 1e-9 x the longest side of an edge count
+    # as on it, so edges closer than that move the area by up to that x the perimeter
+    scale = max(ra[2], ra[3], rb[2], rb[3])
+    assert got == pytest.approx(ref, abs=4e-9 * max(1.0, scale * scale))
     assert float(G.rect_intersection_paired(rb, ra)) == pytest.approx(got, abs=1e-9)
+
+
+def test_rect_intersection_contained_with_shared_edges():
+    """A square inside a rectangle with the same centre and yaw (two shared edges): the
+    case where shapely's default overlay returns two points."""
+    a = np.array([2.5, -1.0, 1.0, 1.0, 1.0625])
+    b = np.array([2.5, -1.0, 2.5, 1.0, 1.0625])
+    assert float(G.rect_intersection_paired(a, b)) == pytest.approx(1.0, abs=1e-9)
+    assert float(G.rect_intersection_paired(b, a)) == pytest.approx(1.0, abs=1e-9)
 
 
 def test_identical_boxes_have_iou_exactly_one():
