@@ -6,6 +6,7 @@ argument ("auto", "torch", "cpp", "triton").
 """
 
 from mononerd.ops._ext import backends
+from mononerd.ops.boxes import iou_3d, iou_bev, nms_bev
 from mononerd.ops.frustum_sampling import VoxelGrid, frustum_to_voxel, sample_frustum
 from mononerd.ops.volume_render import RenderOutput, sdf_to_density, volume_render
 
@@ -14,6 +15,9 @@ __all__ = [
     "VoxelGrid",
     "backends",
     "frustum_to_voxel",
+    "iou_3d",
+    "iou_bev",
+    "nms_bev",
     "sample_frustum",
     "sdf_to_density",
     "volume_render",
