@@ -44,8 +44,10 @@ __all__ = [
     "IMAGENET_STD",
     "KittiDataset",
     "PreprocessConfig",
+    "build_sample",
     "collate_kitti",
     "kitti_difficulty",
+    "preprocess_image",
     "read_image",
     "sparse_depth_map",
 ]
@@ -266,100 +268,148 @@ class KittiDataset(Dataset):
         paths = self._paths(fid)
         calib = read_calib(paths["calib"])
         image = read_image(paths["image_2"])
-        sample: dict[str, Any] = {"frame_id": fid}
-        img, raw, geo = self._image(image)
-        sample["image"], sample["image_raw"] = img, raw
-        H0, W0 = image.shape[:2]
-        if self.load_right:
-            right = read_image(paths["image_3"])
-            if right.shape != image.shape:
-                raise KittiFormatError(
-                    paths["image_3"],
-                    f"size {right.shape[:2]} differs from image_2 {image.shape[:2]}",
-                )
-            sample["image_right"], sample["image_right_raw"], _ = self._image(right)
-        top, left, scale, in_h, in_w = geo
-        P2 = crop_projection(calib.P2, top, left, scale)
-        sample["P2"] = torch.from_numpy(P2.astype(np.float32))
-        if calib.P3 is not None:
-            sample["P3"] = torch.from_numpy(
-                crop_projection(calib.P3, top, left, scale).astype(np.float32)
-            )
-        elif self.load_right:
-            raise KittiFormatError(paths["calib"], "missing P3 (needed for the right image)")
-        sample["R0_rect"] = torch.from_numpy(calib.R0_rect.astype(np.float32))
-        sample["Tr_velo_to_cam"] = torch.from_numpy(calib.Tr_velo_to_cam.astype(np.float32))
-        H, W = img.shape[1:]
-        if self.load_points:
-            pts = read_velodyne(paths["velodyne"])
-            rect = velo_to_rect(pts, calib.R0_rect, calib.Tr_velo_to_cam)
-            sample["points"] = torch.from_numpy(pts)
-            sample["points_rect"] = torch.from_numpy(rect.astype(np.float32))
-            depth = sparse_depth_map(rect, P2, (H, W), self.preprocess.depth_range, (in_h, in_w))
-            sample["depth"] = torch.from_numpy(depth)
+        right = read_image(paths["image_3"]) if self.load_right else None
+        points = read_velodyne(paths["velodyne"]) if self.load_points else None
         anno = read_label_file(paths["label_2"]) if self.load_labels else empty_anno()
-        sample.update(self._labels(anno, top, left, scale))
-        sample["image_shape"] = torch.tensor([H0, W0], dtype=torch.int64)
-        sample["input_shape"] = torch.tensor([in_h, in_w], dtype=torch.int64)
-        sample["crop"] = torch.tensor([top, left], dtype=torch.int64)
-        sample["scale"] = float(scale)
-        return sample
+        return build_sample(
+            fid,
+            image,
+            calib,
+            preprocess=self.preprocess,
+            classes=self.classes,
+            class_map=self.class_map,
+            image_right=right,
+            points=points,
+            anno=anno,
+            paths=paths,
+        )
 
     def calibration(self, index: int) -> Calibration:
         """The frame's calibration as read from its file (before the crop)."""
         return read_calib(self._paths(self.frames[index].fid)["calib"])
 
     def _image(self, image: np.ndarray):
-        """uint8 [H0, W0, 3] -> (normalised [3, H, W], raw [3, H, W], (top, left, scale, h, w))."""
-        cfg = self.preprocess
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
-        if cfg.scale != 1.0:
-            size = (int(round(x.shape[1] * cfg.scale)), int(round(x.shape[2] * cfg.scale)))
-            x = torch.nn.functional.interpolate(
-                x[None], size=size, mode="bilinear", align_corners=False, antialias=cfg.scale < 1.0
-            )[0].clamp_(0.0, 1.0)
-        h, w = x.shape[1:]
-        top = h - cfg.crop_height if cfg.crop_height is not None and h > cfg.crop_height else 0
-        left = (w - cfg.max_width) // 2 if cfg.max_width is not None and w > cfg.max_width else 0
-        x = x[:, top:, left : left + (cfg.max_width or w)]
-        in_h, in_w = x.shape[1:]
-        m = cfg.pad_multiple
-        H, W = -(-in_h // m) * m, -(-in_w // m) * m
-        mean = torch.tensor(cfg.mean).view(3, 1, 1)
-        std = torch.tensor(cfg.std).view(3, 1, 1)
-        raw = torch.zeros(3, H, W)
-        raw[:, :in_h, :in_w] = x
-        norm = torch.zeros(3, H, W)
-        norm[:, :in_h, :in_w] = (x - mean) / std
-        return norm, raw, (int(top), int(left), float(cfg.scale), int(in_h), int(in_w))
+        return preprocess_image(image, self.preprocess)
 
     def _labels(self, anno: dict, top: int, left: int, scale: float) -> dict[str, Any]:
-        names = [str(n) for n in anno["name"]]
-        mapped = [self.class_map.get(n, n) for n in names]
-        keep = np.array(
-            [m in self.classes and n != "DontCare" for n, m in zip(names, mapped)], bool
+        return _label_tensors(anno, top, left, scale, self.classes, self.class_map)
+
+
+def preprocess_image(image: np.ndarray, cfg: PreprocessConfig = PreprocessConfig()):
+    """uint8 [H0, W0, 3] -> (normalised [3, H, W], raw [3, H, W], (top, left, scale, h, w))
+    with the preprocessing of :class:`PreprocessConfig` (resize, crop, pad, normalise)."""
+    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+    if cfg.scale != 1.0:
+        size = (int(round(x.shape[1] * cfg.scale)), int(round(x.shape[2] * cfg.scale)))
+        x = torch.nn.functional.interpolate(
+            x[None], size=size, mode="bilinear", align_corners=False, antialias=cfg.scale < 1.0
+        )[0].clamp_(0.0, 1.0)
+    h, w = x.shape[1:]
+    top = h - cfg.crop_height if cfg.crop_height is not None and h > cfg.crop_height else 0
+    left = (w - cfg.max_width) // 2 if cfg.max_width is not None and w > cfg.max_width else 0
+    x = x[:, top:, left : left + (cfg.max_width or w)]
+    in_h, in_w = x.shape[1:]
+    m = cfg.pad_multiple
+    H, W = -(-in_h // m) * m, -(-in_w // m) * m
+    mean = torch.tensor(cfg.mean).view(3, 1, 1)
+    std = torch.tensor(cfg.std).view(3, 1, 1)
+    raw = torch.zeros(3, H, W)
+    raw[:, :in_h, :in_w] = x
+    norm = torch.zeros(3, H, W)
+    norm[:, :in_h, :in_w] = (x - mean) / std
+    return norm, raw, (int(top), int(left), float(cfg.scale), int(in_h), int(in_w))
+
+
+def _label_tensors(
+    anno: dict, top: int, left: int, scale: float, classes: Sequence[str], class_map: Mapping
+) -> dict[str, Any]:
+    names = [str(n) for n in anno["name"]]
+    mapped = [class_map.get(n, n) for n in names]
+    keep = np.array([m in classes and n != "DontCare" for n, m in zip(names, mapped)], bool)
+    dc = np.array([n == "DontCare" for n in names], bool)
+    shift = np.array([left, top, left, top], dtype=np.float64)
+    boxes = np.concatenate(
+        [anno["location"], anno["dimensions"], anno["rotation_y"][:, None]], axis=1
+    )[keep]
+    difficulty = kitti_difficulty(anno["bbox"], anno["occluded"], anno["truncated"])
+    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
+    return {
+        "gt_boxes_cam": f32(boxes.reshape(-1, 7)),
+        "gt_boxes_lidar": f32(boxes_cam_to_lidar(boxes).reshape(-1, 7)),
+        "gt_names": [m for m, k in zip(mapped, keep) if k],
+        "gt_classes": torch.tensor(
+            [list(classes).index(m) + 1 for m, k in zip(mapped, keep) if k], dtype=torch.int64
+        ),
+        "gt_boxes_2d": f32((anno["bbox"][keep] * scale - shift).reshape(-1, 4)),
+        "gt_truncated": f32(anno["truncated"][keep]),
+        "gt_occluded": torch.from_numpy(anno["occluded"][keep].astype(np.int64)),
+        "gt_alpha": f32(anno["alpha"][keep]),
+        "gt_difficulty": torch.from_numpy(difficulty[keep]),
+        "dontcare_boxes_2d": f32((anno["bbox"][dc] * scale - shift).reshape(-1, 4)),
+    }
+
+
+def build_sample(
+    frame_id: str,
+    image: np.ndarray,
+    calib: Calibration,
+    preprocess: PreprocessConfig = PreprocessConfig(),
+    classes: Sequence[str] = DEFAULT_CLASSES,
+    class_map: Optional[Mapping[str, str]] = None,
+    image_right: Optional[np.ndarray] = None,
+    points: Optional[np.ndarray] = None,
+    anno: Optional[dict] = None,
+    paths: Optional[Mapping[str, Path]] = None,
+) -> dict[str, Any]:
+    """One sample (the keys of :class:`KittiDataset`) from arrays already read:
+    ``image`` uint8 ``[H0, W0, 3]``, its :class:`Calibration`, optionally the right
+    image, the Velodyne scan ``[P, 4]`` (keys ``points``, ``points_rect``,
+    ``depth``) and the label annotation (default: no objects). ``paths`` (kind ->
+    file) only name the files in errors. Used by :class:`KittiDataset` and for a
+    single image at inference."""
+    paths = dict(paths or {})
+    classes = tuple(classes)
+    class_map = dict(DEFAULT_CLASS_MAP if class_map is None else class_map)
+    sample: dict[str, Any] = {"frame_id": frame_id}
+    img, raw, geo = preprocess_image(image, preprocess)
+    sample["image"], sample["image_raw"] = img, raw
+    H0, W0 = image.shape[:2]
+    if image_right is not None:
+        if image_right.shape != image.shape:
+            raise KittiFormatError(
+                paths.get("image_3", "<image_3>"),
+                f"size {image_right.shape[:2]} differs from image_2 {image.shape[:2]}",
+            )
+        sample["image_right"], sample["image_right_raw"], _ = preprocess_image(
+            image_right, preprocess
         )
-        dc = np.array([n == "DontCare" for n in names], bool)
-        shift = np.array([left, top, left, top], dtype=np.float64)
-        boxes = np.concatenate(
-            [anno["location"], anno["dimensions"], anno["rotation_y"][:, None]], axis=1
-        )[keep]
-        difficulty = kitti_difficulty(anno["bbox"], anno["occluded"], anno["truncated"])
-        f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
-        return {
-            "gt_boxes_cam": f32(boxes.reshape(-1, 7)),
-            "gt_boxes_lidar": f32(boxes_cam_to_lidar(boxes).reshape(-1, 7)),
-            "gt_names": [m for m, k in zip(mapped, keep) if k],
-            "gt_classes": torch.tensor(
-                [self.classes.index(m) + 1 for m, k in zip(mapped, keep) if k], dtype=torch.int64
-            ),
-            "gt_boxes_2d": f32((anno["bbox"][keep] * scale - shift).reshape(-1, 4)),
-            "gt_truncated": f32(anno["truncated"][keep]),
-            "gt_occluded": torch.from_numpy(anno["occluded"][keep].astype(np.int64)),
-            "gt_alpha": f32(anno["alpha"][keep]),
-            "gt_difficulty": torch.from_numpy(difficulty[keep]),
-            "dontcare_boxes_2d": f32((anno["bbox"][dc] * scale - shift).reshape(-1, 4)),
-        }
+    top, left, scale, in_h, in_w = geo
+    P2 = crop_projection(calib.P2, top, left, scale)
+    sample["P2"] = torch.from_numpy(P2.astype(np.float32))
+    if calib.P3 is not None:
+        sample["P3"] = torch.from_numpy(
+            crop_projection(calib.P3, top, left, scale).astype(np.float32)
+        )
+    elif image_right is not None:
+        raise KittiFormatError(
+            paths.get("calib", "<calib>"), "missing P3 (needed for the right image)"
+        )
+    sample["R0_rect"] = torch.from_numpy(calib.R0_rect.astype(np.float32))
+    sample["Tr_velo_to_cam"] = torch.from_numpy(calib.Tr_velo_to_cam.astype(np.float32))
+    H, W = img.shape[1:]
+    if points is not None:
+        rect = velo_to_rect(points, calib.R0_rect, calib.Tr_velo_to_cam)
+        sample["points"] = torch.from_numpy(points)
+        sample["points_rect"] = torch.from_numpy(rect.astype(np.float32))
+        depth = sparse_depth_map(rect, P2, (H, W), preprocess.depth_range, (in_h, in_w))
+        sample["depth"] = torch.from_numpy(depth)
+    anno = empty_anno() if anno is None else anno
+    sample.update(_label_tensors(anno, top, left, scale, classes, class_map))
+    sample["image_shape"] = torch.tensor([H0, W0], dtype=torch.int64)
+    sample["input_shape"] = torch.tensor([in_h, in_w], dtype=torch.int64)
+    sample["crop"] = torch.tensor([top, left], dtype=torch.int64)
+    sample["scale"] = float(scale)
+    return sample
 
 
 # ---------------------------------------------------------------------------
