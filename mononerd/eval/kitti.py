@@ -475,7 +475,9 @@ def evaluate_dirs(
     Frames: the ids of ``split_file`` (one a line), else every ``*.txt`` in
     ``label_dir``. Each frame needs ``label_dir/ID.txt`` (a missing one raises,
     naming the split-file line); a frame without ``det_dir/ID.txt`` has no
-    detections.
+    detections (with a warning giving their count and first ids), but a
+    ``det_dir`` holding none of the frames' files raises :class:`KittiFormatError`
+    naming it (and its ``data/`` subfolder when that holds them).
     """
     label_dir, det_dir = Path(label_dir), Path(det_dir)
     if not label_dir.is_dir():
@@ -496,9 +498,37 @@ def evaluate_dirs(
         ids = sorted(p.stem for p in label_dir.glob("*.txt"))
     if not ids:
         raise KittiFormatError(split_file or label_dir, "no frames to evaluate")
+    _check_detection_files(det_dir, ids)
     gt_annos = load_annos(label_dir, ids)
     dt_annos = load_annos(det_dir, ids, missing_ok=True)
     return evaluate(gt_annos, dt_annos, classes)
+
+
+def _check_detection_files(det_dir: Path, ids: Sequence[str]) -> None:
+    """A detection folder holding none of the frames' files is an error (most likely
+    the wrong folder: it would score all-zero APs); some missing files warn."""
+    present = {p.name for p in det_dir.iterdir()} if det_dir.is_dir() else set()
+    missing = [fid for fid in ids if f"{fid}.txt" not in present]
+    if not missing:
+        return
+    if len(missing) == len(ids):
+        hint = ""
+        sub = det_dir / "data"
+        if sub.is_dir() and any((sub / f"{fid}.txt").is_file() for fid in ids[:100]):
+            hint = f"; the detections seem to be in its data/ subfolder: {sub}"
+        raise KittiFormatError(
+            det_dir,
+            f"detection folder holds none of the {len(ids)} frames' files "
+            f"(e.g. {ids[0]}.txt){hint}",
+        )
+    import warnings
+
+    first = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
+    warnings.warn(
+        f"{det_dir}: {len(missing)} of {len(ids)} frames have no detection file "
+        f"(counted as frames without detections): {first}",
+        stacklevel=3,
+    )
 
 
 def format_results(results: dict[str, dict]) -> str:

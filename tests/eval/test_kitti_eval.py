@@ -615,3 +615,33 @@ def test_benchmark_row_small():
     row = K.eval_kitti_benchmark_row(frames=40)
     assert row["frames"] == 40 and row["gt"] > 100 and row["detections"] > 500
     assert row["seconds"] > 0 and row["seconds_with_files"] > 0
+
+
+def test_detection_folder_without_any_frame_file_is_an_error(tmp_path, capsys):
+    """Pointing at the run folder instead of its data/ subfolder must not score zeros."""
+    from mononerd.cli import main
+
+    _write_set(tmp_path)
+    run = tmp_path / "run"
+    (run / "data").mkdir(parents=True)
+    for p in (tmp_path / "det").iterdir():
+        (run / "data" / p.name).write_text(p.read_text())
+    with pytest.raises(KittiFormatError, match=r"none of the 6 frames.*data/ subfolder"):
+        K.evaluate_dirs(tmp_path / "label_2", run, tmp_path / "val.txt")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(KittiFormatError, match=r"empty: detection folder holds none") as err:
+        K.evaluate_dirs(tmp_path / "label_2", empty, tmp_path / "val.txt")
+    assert "subfolder" not in str(err.value)
+    argv = ["eval-kitti", "--label-dir", str(tmp_path / "label_2"), "--det-dir", str(run)]
+    assert main(argv) == 1
+    assert "data/ subfolder" in capsys.readouterr().err
+    assert K.evaluate_dirs(tmp_path / "label_2", run / "data", tmp_path / "val.txt")
+
+
+def test_some_missing_detection_files_warn_with_count_and_ids(tmp_path):
+    _write_set(tmp_path, frames=8)
+    for fid in ("000002", "000005"):
+        (tmp_path / "det" / f"{fid}.txt").unlink()
+    with pytest.warns(UserWarning, match=r"2 of 8 frames have no detection file.*000002, 000005"):
+        K.evaluate_dirs(tmp_path / "label_2", tmp_path / "det", tmp_path / "val.txt")
