@@ -331,6 +331,17 @@ def test_loss_drops_gt_outside_range_and_weight_zero():
     torch.testing.assert_close(total, terms["cls"] + terms["loc"])
 
 
+def test_loss_without_gt_and_empty_kitti_lines():
+    torch.manual_seed(0)
+    head = _head(grid=(5, 6))
+    preds = head(torch.randn(2, 64, 5, 6))
+    total, terms = head.loss(preds, torch.zeros(2, 0, 7), torch.zeros(2, 0, dtype=torch.long))
+    assert terms["num_pos"] == 0 and terms["loc"] == 0 and terms["iou"] == 0
+    assert torch.isfinite(total) and total > 0
+    total.backward()
+    assert kitti_lines(np.zeros((0, 7)), [], [], ("Car",), P2, (0, 0), 1.0, (375, 1242)) == []
+
+
 def _random_case(seed=0):
     torch.manual_seed(seed)
     head = _head(grid=(9, 11))
