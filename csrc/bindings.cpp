@@ -12,6 +12,7 @@ namespace py = pybind11;
 namespace mononerd {
 void bind_volume_render(py::module_& m);
 void bind_frustum_sampling(py::module_& m);
+void bind_boxes(py::module_& m);
 }  // namespace mononerd
 
 #ifndef MONONERD_MODULE
@@ -66,4 +67,5 @@ PYBIND11_MODULE(MONONERD_MODULE, m) {
   m.def("vexpm1_f64", [](double x) { return mononerd::vmath::expm1(x); });
   mononerd::bind_volume_render(m);
   mononerd::bind_frustum_sampling(m);
+  mononerd::bind_boxes(m);
 }

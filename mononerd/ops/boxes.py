@@ -263,7 +263,7 @@ def _cpp_nms(boxes: Tensor, scores: Tensor, iou_threshold: float) -> Tensor:
     if boxes.shape[0] == 0:
         return torch.zeros(0, dtype=torch.long)
     keep = _ext.ext().boxes_nms_bev(_ext.as_array(boxes), _ext.as_array(scores),
-                                    float(iou_threshold))
+                                    float(iou_threshold), _ext.num_threads())
     return torch.from_numpy(keep)
 
 

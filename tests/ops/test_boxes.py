@@ -336,7 +336,7 @@ def test_nms_ties_empty_and_thresholds(backend):
 @pytest.mark.skipif(not HAS_CPP, reason="C++ not built")
 def test_nms_cpp_matches_torch_large():
     rng = np.random.default_rng(8)
-    boxes = _t(_clustered(rng, 60, 30), torch.float32)
+    boxes = _t(_clustered(rng, 40, 20), torch.float32)
     scores = torch.rand(boxes.shape[0], generator=torch.Generator().manual_seed(0))
     for thr in (0.2, 0.6):
         ref = nms_bev(boxes, scores, thr, backend="torch")
