@@ -1,0 +1,17 @@
+"""The MonoNeRD detector, one module per section of the paper.
+
+- :mod:`~mononerd.models.backbone`: dilated ResNet-34 + SPP/upconv neck (F_2D)
+- :mod:`~mononerd.models.frustum`: position-aware frustum (QKV / Cat. lifting, planes)
+- :mod:`~mononerd.models.fields`: f1 (SDF + features), f2 (RGB), beta
+- :mod:`~mononerd.models.rendering`: own-view and other-view volume rendering
+- :mod:`~mononerd.models.voxels`: frustum -> voxel features (tanh density gate)
+- :mod:`~mononerd.models.losses`: SSIM, RGB, depth and SDF losses
+- :mod:`~mononerd.models.representation`: the above assembled
+- :mod:`~mononerd.models.bev`, :mod:`~mononerd.models.head`: BEV backbone, anchor head
+- :mod:`~mononerd.models.mononerd`: :class:`MonoNeRD`, the whole detector
+"""
+
+from mononerd.models.mononerd import MonoNeRD, count_parameters
+from mononerd.models.representation import Representation
+
+__all__ = ["MonoNeRD", "Representation", "count_parameters"]

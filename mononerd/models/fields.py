@@ -1,0 +1,56 @@
+r"""The frustum as a NeRF-like field (paper Sec. 3.2, "Frustum as NeRF", Eqs. 8-10).
+
+- :class:`SDFField` (f1): ``hidden`` x (Conv3d(C, C, 3) + Softplus(beta=100)), then
+  Conv3d(C, C + 1, 3): channel 0 is the signed distance s, channels 1..C the features
+  V'' (all convs with bias).
+- :class:`RGBField` (f2): Conv3d(C, 3, 3, no bias) + Sigmoid on V'': the colour c.
+- :class:`LaplaceBeta`: the learnable scale beta of the Laplace CDF, initialised to
+  0.01; the effective value is |beta| + beta_min (1e-4). The density is
+  :math:`\sigma = \tfrac{1}{\beta}\Psi_\beta(-s)` (:func:`mononerd.ops.sdf_to_density`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["LaplaceBeta", "RGBField", "SDFField"]
+
+
+class SDFField(nn.Module):
+    """F_P [B, C, D, h, w] -> (sdf [B, D, h, w], features V'' [B, C, D, h, w])."""
+
+    def __init__(self, channels: int = 32, hidden: int = 2, softplus_beta: float = 100.0):
+        super().__init__()
+        layers: list[nn.Module] = []
+        for _ in range(hidden):
+            layers += [nn.Conv3d(channels, channels, 3, 1, 1), nn.Softplus(beta=softplus_beta)]
+        layers.append(nn.Conv3d(channels, channels + 1, 3, 1, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, frustum: Tensor) -> tuple[Tensor, Tensor]:
+        out = self.net(frustum)
+        return out[:, 0], out[:, 1:]
+
+
+class RGBField(nn.Module):
+    """V'' [B, C, D, h, w] -> colour [B, 3, D, h, w] in (0, 1)."""
+
+    def __init__(self, channels: int = 32):
+        super().__init__()
+        self.conv = nn.Conv3d(channels, 3, 3, 1, 1, bias=False)
+
+    def forward(self, features: Tensor) -> Tensor:
+        return torch.sigmoid(self.conv(features))
+
+
+class LaplaceBeta(nn.Module):
+    """``forward()`` -> the effective beta, a 0-dim tensor |beta| + beta_min."""
+
+    def __init__(self, init: float = 0.01, beta_min: float = 1e-4):
+        super().__init__()
+        self.beta = nn.Parameter(torch.tensor(float(init)))
+        self.beta_min = float(beta_min)
+
+    def forward(self) -> Tensor:
+        return self.beta.abs() + self.beta_min
