@@ -19,6 +19,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("mononerd.benchmarks", "run the kernel benchmarks and print the table"),
     "make-synthetic": ("mononerd.data.synthetic", "write a synthetic KITTI-format dataset"),
     "eval-kitti": ("mononerd.eval.kitti", "official KITTI 3D detection evaluation (AP R40/R11)"),
+    "train": ("mononerd.engine.trainer", "train a config (checkpoints, resume, torchrun DDP)"),
+    "eval": ("mononerd.engine.evaluate", "evaluate a checkpoint on a split (KITTI APs, depth)"),
+    "infer": ("mononerd.engine.infer", "detections and pictures for images or dataset frames"),
+    "demo": ("mononerd.engine.demo", "synthetic data -> train -> evaluate -> HTML report"),
 }
 
 

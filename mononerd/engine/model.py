@@ -1,0 +1,54 @@
+"""Which model a run trains: :class:`mononerd.models.MonoNeRD` unless told otherwise.
+
+The engine takes any ``nn.Module`` built as ``factory(cfg)`` that follows the
+detector's contract: ``model(batch)`` on a :func:`mononerd.data.collate_kitti`
+batch returns ``{"loss", "losses": {name: 0-dim}}`` in training mode and
+``{"detections": [...], "depth", "rgb", "bev_density"}`` in eval mode.
+On the command line ``--model MODULE:NAME`` names another factory.
+"""
+
+from __future__ import annotations
+
+import importlib
+import random
+from typing import Callable, Optional, Union
+
+import numpy as np
+import torch
+
+from mononerd.config import Config
+
+__all__ = ["ModelFactory", "build_model", "resolve_model_factory", "seed_everything"]
+
+ModelFactory = Callable[[Config], torch.nn.Module]
+DEFAULT_MODEL = "mononerd.models:MonoNeRD"
+
+
+def resolve_model_factory(spec: Union[str, ModelFactory, None] = None) -> ModelFactory:
+    """``None`` -> MonoNeRD; ``"module:name"`` -> that attribute; a callable as is."""
+    if callable(spec):
+        return spec
+    spec = spec or DEFAULT_MODEL
+    module_name, sep, attr = spec.partition(":")
+    if not sep or not attr:
+        raise ValueError(f"model factory must be 'module:name', got {spec!r}")
+    try:
+        module = importlib.import_module(module_name)
+        return getattr(module, attr)
+    except (ImportError, AttributeError) as exc:
+        raise ImportError(f"cannot load the model {spec!r}: {exc}") from exc
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def build_model(
+    cfg: Config, factory: Union[str, ModelFactory, None] = None, seed: Optional[int] = None
+) -> torch.nn.Module:
+    """``factory(cfg)`` after seeding every RNG with ``seed`` (default
+    ``cfg.train.seed``), so the initial weights are a function of the seed."""
+    seed_everything(cfg.train.seed if seed is None else seed)
+    return resolve_model_factory(factory)(cfg)
