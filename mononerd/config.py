@@ -287,7 +287,7 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    source: Optional[str] = None  # the file it was loaded from (set by load_config)
+    source: Optional[str] = field(default=None, compare=False)  # the file (set by load_config)
 
 
 # --------------------------------------------------------------------------- loading

@@ -202,5 +202,8 @@ def load_torchvision_resnet(resnet: ResNet, path: str) -> dict[str, list[str]]:
                          f"dict (expected tensors named conv1.weight, layer1.0.conv1.weight, ...)")
     own = resnet.state_dict()
     loaded = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    for k in [k for k in loaded if k.endswith("num_batches_tracked")]:  # a scalar: goes
+        if k.replace("num_batches_tracked", "weight") not in loaded:    # with its norm layer
+            del loaded[k]
     resnet.load_state_dict(loaded, strict=False)
     return {"loaded": sorted(loaded), "skipped": sorted(set(own) - set(loaded))}

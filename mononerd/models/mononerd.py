@@ -30,8 +30,9 @@ class MonoNeRD(nn.Module):
     weighted term}}`` with the rendering terms (``rgb``, ``depth``, ``sdf``, and
     ``right_rgb`` with the other view) and the detection terms (``cls``, ``loc``,
     ``dir``, ``iou``); ``loss`` is their sum. Needs the batch keys ``image``, ``P2``,
-    ``gt_boxes_lidar``, ``gt_classes``, ``gt_truncated`` (boxes with truncation >=
-    ``data.max_truncation`` are dropped) and those of :class:`Representation`.
+    ``gt_boxes_lidar``, ``gt_classes`` and those of :class:`Representation` (the
+    engine's training dataset drops boxes with truncation >= ``data.max_truncation``,
+    :func:`mononerd.engine.data.build_dataset`).
 
     Eval mode: ``{"detections": [per frame {"boxes_lidar" [N, 7], "scores" [N],
     "labels" [N] (0-based into ``data.classes``), "kitti_lines" list[str]}],
@@ -54,11 +55,8 @@ class MonoNeRD(nn.Module):
         rep = self.representation(batch)
         preds = self.head(self.bev(rep["volume"]))
         if self.training:
-            classes = batch["gt_classes"]
-            if "gt_truncated" in batch:
-                keep = batch["gt_truncated"] < self.cfg.data.max_truncation
-                classes = torch.where(keep, classes, torch.zeros_like(classes))
-            det_total, det_terms = self.head.loss(preds, batch["gt_boxes_lidar"], classes)
+            det_total, det_terms = self.head.loss(preds, batch["gt_boxes_lidar"],
+                                                  batch["gt_classes"])
             terms = {k: v.detach() for k, v in rep["losses"].items()}
             terms.update({k: v for k, v in det_terms.items() if k in ("cls", "loc", "dir", "iou")})
             loss = det_total + sum(rep["losses"].values(), torch.zeros((), device=det_total.device))
