@@ -1,0 +1,39 @@
+"""Smoke test of the real detector through the engine (skipped while
+``mononerd.models.MonoNeRD`` cannot be imported)."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import SYNTH
+
+try:
+    from mononerd.models import MonoNeRD
+except Exception:  # the detector is not there (yet)
+    MonoNeRD = None
+
+# the `synthetic` config shrunk to a smoke test; adjust with the model
+SHRINK = {
+    "train.batch_size": 1,
+    "train.epochs": 1,
+    "train.workers": 0,
+    "train.eval_every": 0,
+    "data.crop_height": None,
+    "model.frustum.num_planes": 16,
+}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(MonoNeRD is None, reason="mononerd.models.MonoNeRD cannot be imported")
+def test_real_model_trains_resumes_and_evaluates(synth_root, tmp_path):
+    from mononerd.config import load_config, shipped_configs
+    from mononerd.engine.trainer import train
+
+    name = "synthetic" if "synthetic" in shipped_configs() else "kitti"
+    cfg = load_config(name, **SHRINK, **{"data.root": str(synth_root),
+                                         "data.synthetic": dict(SYNTH)})  # fmt: skip
+    res = train(cfg, tmp_path / "run", max_steps=1, device="cpu", progress=False,
+                evaluate=False)  # fmt: skip
+    assert res["step"] == 1
+    res = train(cfg, tmp_path / "run", max_steps=2, resume=True, device="cpu", progress=False)
+    assert res["step"] == 2 and res["eval"]["kitti"] is not None
+    assert res["eval"]["depth_mae"] is not None
