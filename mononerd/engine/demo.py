@@ -38,6 +38,8 @@ __all__ = ["QUICK_MAX_STEPS", "QUICK_OVERRIDES", "configure_parser", "run_demo",
 QUICK_OVERRIDES: dict[str, Any] = {
     "data.synthetic.frames": 16,
     "data.synthetic.val_fraction": 0.25,
+    "data.synthetic.size": [188, 621],  # half KITTI size, read at twice the scale:
+    "data.scale": 0.5,  # the same 96 x 320 input as the synthetic config, 4x faster to make
     "train.epochs": 2,
     "train.eval_every": 0,
     "train.checkpoint_every": 0,
