@@ -498,8 +498,8 @@ def evaluate_dirs(
         ids = sorted(p.stem for p in label_dir.glob("*.txt"))
     if not ids:
         raise KittiFormatError(split_file or label_dir, "no frames to evaluate")
-    _check_detection_files(det_dir, ids)
     gt_annos = load_annos(label_dir, ids)
+    _check_detection_files(det_dir, ids)
     dt_annos = load_annos(det_dir, ids, missing_ok=True)
     return evaluate(gt_annos, dt_annos, classes)
 
