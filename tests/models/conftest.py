@@ -44,7 +44,8 @@ def tiny_data(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("tiny_synthetic")
     make_synthetic(root, frames=4, seed=3, workers=1, progress=False, size=(64, 192),
-                   pedestrians=False, objects=(3, 5), lidar_azimuths=360, val_fraction=0.5)
+                   pedestrians=False, objects=(3, 5), lidar_azimuths=360, val_fraction=0.5,
+                   min_label_height=4.0)
     return root
 
 

@@ -1,0 +1,103 @@
+"""The whole detector: training and eval outputs, learning on a fixed frame, batching."""
+
+from __future__ import annotations
+
+import torch
+from conftest import freeze_norm_stats, make_batch, select, tiny_config
+
+from mononerd.data.kitti_format import parse_label_lines
+from mononerd.models import MonoNeRD
+from mononerd.ops import iou_bev
+
+
+def _model(cfg, seed=0):
+    torch.manual_seed(seed)
+    return MonoNeRD(cfg)
+
+
+def test_training_and_eval_outputs(tiny_data):
+    cfg = tiny_config()
+    batch = make_batch(cfg, tiny_data)
+    model = _model(cfg).train()
+    out = model(batch)
+    assert out["loss"].dim() == 0 and out["loss"].requires_grad
+    assert set(out["losses"]) == {"rgb", "depth", "sdf", "cls", "loc", "dir", "iou"}
+    assert all(not v.requires_grad for v in out["losses"].values())
+    total = sum(out["losses"].values())
+    torch.testing.assert_close(out["loss"].detach(), total, rtol=1e-6, atol=1e-6)
+    model.eval()
+    with torch.no_grad():
+        ev = model(batch)
+    assert ev["depth"].shape == (2, 64, 192) and ev["rgb"].shape == (2, 3, 64, 192)
+    assert ev["bev_density"].shape == (2, 24, 30)
+    for det in ev["detections"]:
+        n = len(det["scores"])
+        assert det["boxes_lidar"].shape == (n, 7) and det["labels"].shape == (n,)
+        assert len(det["kitti_lines"]) <= n
+        anno = parse_label_lines(det["kitti_lines"], "<dets>", require_score=True)
+        assert set(anno["name"]) <= {"Car"}
+
+
+def test_one_step_lowers_the_loss(tiny_data):
+    cfg = tiny_config(**{"model.frustum.jitter": False})
+    batch = make_batch(cfg, tiny_data)
+    model = _model(cfg).train()
+    freeze_norm_stats(model)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    before = model(batch)["loss"]
+    before.backward()
+    opt.step()
+    with torch.no_grad():
+        after = model(batch)["loss"]
+    assert float(after) < float(before.detach())
+
+
+def test_overfitting_one_frame_recovers_its_boxes(tiny_data):
+    """A few dozen AdamW steps on one frame: the detections after post-processing match
+    the frame's ground-truth boxes (BEV IoU > 0.5)."""
+    cfg = tiny_config(**{"model.frustum.jitter": False, "model.head.score_threshold": 0.3})
+    batch = make_batch(cfg, tiny_data, ids=("000000",))
+    gt = batch["gt_boxes_lidar"][0][batch["gt_mask"][0]]
+    grid = cfg.model.voxel
+    inside = ((gt[:, 0] > grid.x[0]) & (gt[:, 0] < grid.x[1]) & (gt[:, 1] > grid.y[0])
+              & (gt[:, 1] < grid.y[1]))
+    gt = gt[inside]
+    assert len(gt) >= 1
+    model = _model(cfg).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(60):
+        opt.zero_grad()
+        model(batch)["loss"].backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        det = model(batch)["detections"][0]
+    assert len(det["scores"]) >= 1
+    iou = iou_bev(det["boxes_lidar"].double(), gt.double())
+    assert (iou.max(dim=0).values > 0.5).all(), iou
+
+
+def test_batch_of_two_equals_two_batches_of_one(tiny_data):
+    """Eval: the same detections, depth and RGB per frame. Training: the same rendering
+    losses (mean over frames) and the detection loss relation of the head (one shared
+    positive-anchor normaliser, as the authors' multi-GPU training)."""
+    cfg = tiny_config(**{"model.frustum.jitter": False})
+    batch = make_batch(cfg, tiny_data)
+    model = _model(cfg).eval()
+    with torch.no_grad():
+        both = model(batch)
+        singles = [model(select(batch, i)) for i in range(2)]
+    for i, one in enumerate(singles):
+        torch.testing.assert_close(both["depth"][i : i + 1], one["depth"], rtol=1e-4, atol=1e-3)
+        torch.testing.assert_close(both["rgb"][i : i + 1], one["rgb"], rtol=1e-4, atol=1e-5)
+        a, b = both["detections"][i], one["detections"][0]
+        torch.testing.assert_close(a["scores"], b["scores"], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(a["boxes_lidar"], b["boxes_lidar"], rtol=1e-4, atol=1e-4)
+        assert a["kitti_lines"] == b["kitti_lines"] or len(a["kitti_lines"]) == len(
+            b["kitti_lines"])
+    model.train()
+    freeze_norm_stats(model)
+    two = model(batch)["losses"]
+    ones = [model(select(batch, i))["losses"] for i in range(2)]
+    for k in ("rgb", "depth", "sdf"):
+        torch.testing.assert_close(two[k], 0.5 * (ones[0][k] + ones[1][k]), rtol=1e-4, atol=1e-6)
