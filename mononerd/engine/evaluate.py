@@ -168,7 +168,15 @@ def evaluate_checkpoint(
     unless ``cfg``); the data is checked first (:func:`prepare_data`)."""
     from mononerd.engine.data import prepare_data
 
-    model, cfg, _ = load_trained_model(ckpt, cfg, device, model_factory)
+    model, cfg, state = load_trained_model(ckpt, cfg, device, model_factory)
+    from mononerd.config import config_to_dict
+    from mononerd.engine.trainer import _diff_keys
+
+    diff = [k for k in _diff_keys(config_to_dict(cfg), state.get("config", {}))
+            if not k.startswith("train.") and k != "data.root"]  # fmt: skip
+    if diff:
+        print(f"eval: the config differs from the checkpoint's in {', '.join(diff)}",
+              file=sys.stderr)  # fmt: skip
     split = split or cfg.data.val_split
     prepare_data(cfg, [split], progress=progress)
     return evaluate_model(model, cfg, split, out_dir, device, workers=workers,
