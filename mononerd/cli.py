@@ -15,7 +15,7 @@ from typing import Optional, Sequence
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "info": ("mononerd.cli", "report the available backends (cpp, triton, CUDA)"),
+    "info": ("mononerd.cli", "report the available backends; --params CONFIG: parameter counts"),
     "bench": ("mononerd.benchmarks", "run the kernel benchmarks and print the table"),
     "make-synthetic": ("mononerd.data.synthetic", "write a synthetic KITTI-format dataset"),
     "eval-kitti": ("mononerd.eval.kitti", "official KITTI 3D detection evaluation (AP R40/R11)"),
@@ -28,17 +28,29 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:  # the `info` command
     parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.add_argument("--params", metavar="CONFIG", default=None,
+                        help="print the trainable parameters per component of CONFIG's model")
 
 
 def run_cli(args: argparse.Namespace) -> int:  # the `info` command
-    from mononerd.ops import backends
+    if args.params:
+        import torch
 
-    info = backends()
+        from mononerd.config import load_config
+        from mononerd.models import MonoNeRD, count_parameters
+
+        with torch.device("meta"):  # shapes only: no memory, no init time
+            info = count_parameters(MonoNeRD(load_config(args.params)))
+    else:
+        from mononerd.ops import backends
+
+        info = backends()
     if args.json:
         print(json.dumps(info, indent=2))
     else:
         for key, value in info.items():
-            print(f"{key:18s} {value}")
+            print(f"{key:18s} {value:,}" if isinstance(value, int) and not isinstance(
+                value, bool) else f"{key:18s} {value}")
     return 0
 
 

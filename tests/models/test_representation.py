@@ -362,3 +362,13 @@ def test_neck_subsampling_matches_authors_nearest():
     x = torch.arange(2 * 8 * 12, dtype=torch.float32).reshape(1, 2, 8, 12)
     torch.testing.assert_close(F.interpolate(x, scale_factor=0.25, mode="nearest"),
                                x[:, :, ::4, ::4])
+
+
+def test_info_params_command(capsys):
+    from mononerd.cli import main
+
+    assert main(["info", "--params", "kitti", "--json"]) == 0
+    import json
+
+    counts = json.loads(capsys.readouterr().out)
+    assert counts["total"] == 5_515_882 and counts["neck"] == 378_400
