@@ -27,6 +27,7 @@ MODULES = (
     "mononerd.benchmarks.volume_render",
     "mononerd.benchmarks.frustum_sampling",
     "mononerd.benchmarks.eval_kitti",
+    "mononerd.benchmarks.boxes",
 )
 
 
