@@ -83,7 +83,13 @@ if X86_64 and not _flag("MONONERD_NATIVE"):
 
 class BuildExt(build_ext):
     """build_ext with one temporary folder per module: the modules compile the
-    same sources with different flags, so their object files must not mix."""
+    same sources with different flags, so their object files must not mix. The modules
+    build one after the other (``-j`` would run them in threads that share
+    ``build_temp``); the files of each module still compile in parallel (ParallelCompile)."""
+
+    def finalize_options(self):
+        super().finalize_options()
+        self.parallel = None
 
     def build_extension(self, ext):
         base = self.build_temp

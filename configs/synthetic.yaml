@@ -11,6 +11,7 @@ data:
   scale: 0.25
   crop_height: null
   max_width: null
+  cache: true               # 160 small training frames: decoded once
   synthetic:
     frames: 200
     seed: 0

@@ -79,6 +79,8 @@ class DataConfig:
     pad_multiple: int = 32
     load_right: bool = False
     max_truncation: float = 0.98  # training boxes with truncation >= this are dropped
+    fov_points: bool = True  # keep only the LiDAR points seen by the camera (the authors')
+    cache: bool = False  # keep decoded training samples in memory (small datasets; no workers)
     synthetic: Optional[SyntheticDataConfig] = None
 
 

@@ -74,6 +74,8 @@ class PreprocessConfig:
     is kept whole). ``max_width``: centre crop of wider images (None: no limit).
     ``pad_multiple``: pad right/bottom with zeros (after normalisation) to a
     multiple. ``depth_range``: open interval (m) of the sparse depth map.
+    ``fov_points``: keep only the LiDAR points in front of the camera whose nearest
+    pixel lies in the image part of the input (the authors' ``FOV_POINTS_ONLY``).
     """
 
     scale: float = 1.0
@@ -83,6 +85,7 @@ class PreprocessConfig:
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
     depth_range: tuple[float, float] = (2.0, 59.6)
+    fov_points: bool = False
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
@@ -399,6 +402,12 @@ def build_sample(
     H, W = img.shape[1:]
     if points is not None:
         rect = velo_to_rect(points, calib.R0_rect, calib.Tr_velo_to_cam)
+        if preprocess.fov_points:
+            uv, z = project_points(P2, rect[:, :3])
+            with np.errstate(invalid="ignore"):
+                col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)  # pixel seen
+                fov = (z > 0) & (col >= 0) & (col < in_w) & (row >= 0) & (row < in_h)
+            points, rect = np.ascontiguousarray(points[fov]), rect[fov]
         sample["points"] = torch.from_numpy(points)
         sample["points_rect"] = torch.from_numpy(rect.astype(np.float32))
         depth = sparse_depth_map(rect, P2, (H, W), preprocess.depth_range, (in_h, in_w))

@@ -45,6 +45,7 @@ def preprocess_config(cfg: Config):
         max_width=d.max_width,
         pad_multiple=d.pad_multiple,
         depth_range=(cfg.model.frustum.near, cfg.model.frustum.far),
+        fov_points=d.fov_points,
     )
 
 
@@ -187,8 +188,31 @@ def build_dataset(
         ids=ids,
     )
     if training:
-        return _DropTruncated(ds, cfg.data.max_truncation)
+        ds = _DropTruncated(ds, cfg.data.max_truncation)
+        if cfg.data.cache:
+            ds = _Cached(ds)
     return ds
+
+
+class _Cached(torch.utils.data.Dataset):
+    """Each sample decoded once and kept in memory (``data.cache``; the trainer then
+    loads in the main process, so the cache lives as long as the run)."""
+
+    def __init__(self, ds):
+        self.ds, self.samples = ds, {}
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getattr__(self, name):
+        if name in ("ds", "samples"):
+            raise AttributeError(name)
+        return getattr(self.ds, name)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        if i not in self.samples:
+            self.samples[i] = self.ds[i]
+        return dict(self.samples[i])
 
 
 class _DropTruncated(torch.utils.data.Dataset):

@@ -200,6 +200,8 @@ def train(
     tc = cfg.train
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / cfg.name
     workers = tc.workers if workers is None else workers
+    if cfg.data.cache:
+        workers = 0  # the in-memory cache lives in this process
     if max_steps is not None and max_steps < 0:
         raise ValueError("max_steps must be >= 0")
     last = run_dir / "last.pt"

@@ -350,3 +350,16 @@ def test_format_error_pickles_and_crosses_dataloader_workers(tmp_path):
     )  # fmt: skip
     with pytest.raises(KittiFormatError, match=r"calib/000001.txt:1: P2 needs 12 numbers"):
         list(loader)
+
+
+def test_fov_points_keeps_the_points_the_camera_sees(tmp_path):
+    _write_kitti(tmp_path)
+    full = KittiDataset(tmp_path, "train")[0]
+    fov = KittiDataset(tmp_path, "train", preprocess=PreprocessConfig(fov_points=True))[0]
+    uv, z = project_points(full["P2"].double().numpy(), full["points_rect"].double().numpy()[:, :3])
+    col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+    keep = (z > 0) & (col >= 0) & (col < 1242) & (row >= 0) & (row < 320)
+    assert 0 < keep.sum() < len(keep)
+    np.testing.assert_array_equal(fov["points"].numpy(), full["points"].numpy()[keep])
+    np.testing.assert_array_equal(fov["points_rect"].numpy(), full["points_rect"].numpy()[keep])
+    np.testing.assert_array_equal(fov["depth"].numpy(), full["depth"].numpy())  # same map
