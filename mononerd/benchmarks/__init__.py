@@ -28,6 +28,7 @@ MODULES = (
     "mononerd.benchmarks.frustum_sampling",
     "mononerd.benchmarks.eval_kitti",
     "mononerd.benchmarks.boxes",
+    "mononerd.benchmarks.model",
 )
 
 

@@ -37,3 +37,22 @@ def test_real_model_trains_resumes_and_evaluates(synth_root, tmp_path):
     res = train(cfg, tmp_path / "run", max_steps=2, resume=True, device="cpu", progress=False)
     assert res["step"] == 2 and res["eval"]["kitti"] is not None
     assert res["eval"]["depth_mae"] is not None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(MonoNeRD is None, reason="mononerd.models.MonoNeRD cannot be imported")
+def test_real_demo_quick_end_to_end(tmp_path):
+    """`mononerd demo --quick` as a user runs it: the shipped synthetic config with the
+    quick overrides, the real detector, data generated into an empty folder."""
+    import json
+
+    from mononerd.cli import main
+
+    out = tmp_path / "report"
+    assert main(["demo", "--quick", "--out", str(out), "--data", str(tmp_path / "data"),
+                 "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"trained", "untrained", "depth_mae", "train_seconds"} <= set(metrics)
+    assert set(metrics["trained"]["Car@loose"]["bev"]["R40"]) == {"easy", "moderate", "hard"}
+    assert all(v > 0 for v in metrics["depth_mae"].values())
+    assert (out / "index.html").is_file() and (out / "loss.png").is_file()
