@@ -532,7 +532,8 @@ def test_missing_detection_file_is_an_empty_frame(tmp_path):
     write_label_file(tmp_path / "gt" / "000001.txt", gts[0])
     write_label_file(tmp_path / "dt" / "000000.txt", dts[0], with_score=True)
     (tmp_path / "split.txt").write_text("000000\n000001\n")
-    res = K.evaluate_dirs(tmp_path / "gt", tmp_path / "dt", tmp_path / "split.txt", ["Car"])
+    with pytest.warns(UserWarning, match="1 of 2 frames have no detection file"):
+        res = K.evaluate_dirs(tmp_path / "gt", tmp_path / "dt", tmp_path / "split.txt", ["Car"])
     # 82 GT, 41 found: precision 1 up to recall 0.5
     assert res["Car"]["3d"]["R40"]["easy"] == pytest.approx(50.0, abs=2.6)
 
