@@ -75,12 +75,12 @@ def _rel(path: str | Path, root: Path) -> str:
 
 
 def _headline(kitti: Optional[dict]) -> dict[str, dict[str, float]]:
-    """{class: {"bev": moderate AP_R40, "3d": ...}} of the strict overlaps."""
+    """{class (overlaps): {"bev": moderate AP_R40, "3d": ...}}, the strict and the loose
+    overlap block of every class (Car: IoU 0.7 and 0.5)."""
     out = {}
     for cls, table in (kitti or {}).items():
-        if "@" in cls:
-            continue
-        out[cls] = {m: table[m]["R40"]["moderate"] for m in ("bbox", "bev", "3d")}
+        name = f"{cls[:-6]} (loose overlaps)" if cls.endswith("@loose") else f"{cls} (strict)"
+        out[name] = {m: table[m]["R40"]["moderate"] for m in ("bbox", "bev", "3d")}
     return out
 
 
@@ -128,7 +128,9 @@ pre {{ background: #f6f6f6; padding: 8px; font-size: 12px; }}
 {e(str(metrics.get("device")))}; validation: {metrics.get("val_frames")} frames.
 Files: <a href="metrics.json">metrics.json</a>, <a href="ap_table.txt">ap_table.txt</a>,
 <a href="run/log.jsonl">run/log.jsonl</a>.</p>
-<h2>Moderate AP<sub>R40</sub> (strict overlaps) and depth error</h2>
+<h2>Moderate AP<sub>R40</sub> and depth error</h2>
+<p>BEV / 3D IoU of the strict overlaps: 0.7 for Car (0.5 for Pedestrian and Cyclist); of
+the loose overlaps: 0.5 (0.25). The 2D bbox overlap is 0.7 (0.5) in both.</p>
 <table><tr><th>class</th><th>metric</th><th>untrained</th><th>trained</th></tr>
 {"".join(rows)}</table>
 <h2>Training loss</h2>
