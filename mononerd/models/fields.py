@@ -2,7 +2,9 @@ r"""The frustum as a NeRF-like field (paper Sec. 3.2, "Frustum as NeRF", Eqs. 8-
 
 - :class:`SDFField` (f1): ``hidden`` x (Conv3d(C, C, 3) + Softplus(beta=100)), then
   Conv3d(C, C + 1, 3): channel 0 is the signed distance s, channels 1..C the features
-  V'' (all convs with bias).
+  V'' (all convs with bias). The Softplus is :class:`LeanSoftplus`: the same function,
+  whose backward reads the derivative off its output, so autograd keeps one frustum-sized
+  tensor per layer instead of two (the next conv saves that output anyway).
 - :class:`RGBField` (f2): Conv3d(C, 3, 3, no bias) + Sigmoid on V'': the colour c.
 - :class:`LaplaceBeta`: the learnable scale beta of the Laplace CDF, initialised to
   0.01; the effective value is |beta| + beta_min (1e-4). The density is
@@ -14,7 +16,36 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["LaplaceBeta", "RGBField", "SDFField"]
+__all__ = ["LaplaceBeta", "LeanSoftplus", "RGBField", "SDFField"]
+
+
+class _SoftplusFromOutput(torch.autograd.Function):
+    """y = softplus_beta(x) (linear above beta x > threshold, as F.softplus), with
+    dy/dx = sigmoid(beta x) = 1 - exp(-beta y) computed from the saved output."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, beta: float, threshold: float) -> Tensor:
+        y = torch.nn.functional.softplus(x, beta, threshold)
+        ctx.save_for_backward(y)
+        ctx.beta = beta
+        return y
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        (y,) = ctx.saved_tensors
+        return g * -torch.expm1(-ctx.beta * y), None, None
+
+
+class LeanSoftplus(nn.Module):
+    """``nn.Softplus(beta, threshold)`` that saves its output, not its input, for the
+    backward (no parameters; the gradient agrees with nn.Softplus to rounding)."""
+
+    def __init__(self, beta: float = 1.0, threshold: float = 20.0):
+        super().__init__()
+        self.beta, self.threshold = float(beta), float(threshold)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return _SoftplusFromOutput.apply(x, self.beta, self.threshold)
 
 
 class SDFField(nn.Module):
@@ -24,7 +55,7 @@ class SDFField(nn.Module):
         super().__init__()
         layers: list[nn.Module] = []
         for _ in range(hidden):
-            layers += [nn.Conv3d(channels, channels, 3, 1, 1), nn.Softplus(beta=softplus_beta)]
+            layers += [nn.Conv3d(channels, channels, 3, 1, 1), LeanSoftplus(softplus_beta)]
         layers.append(nn.Conv3d(channels, channels + 1, 3, 1, 1))
         self.net = nn.Sequential(*layers)
 

@@ -19,8 +19,10 @@ Since K and V do not depend on d and Q is affine in (u', v', s), the u', v' and 
 terms of Q K are constant along d and cancel in the softmax:
 :math:`F_P[c, d] = \mathrm{softmax}_d(K[c]\,W_q[c, 2]\,s_d)\,V[c]`.
 :meth:`PositionAwareFrustum.forward` computes this form (no [B, h, w, D, C] query
-tensor); :func:`qkv_frustum_reference` is the literal formulation (tested equal,
-forward and gradients).
+tensor) and, when gradients are needed, keeps only K W_q[:, 2], V and s for the
+backward, which recomputes the softmax (two frustum-sized tensors fewer held between
+forward and backward); :func:`qkv_frustum_reference` is the literal formulation
+(tested equal, forward and gradients).
 
 "Cat." lifting (Table 4): a learned positional embedding MLP(u', v', s) (Linear 3 -> C,
 ReLU, Linear C -> C) concatenated with the feature repeated along D, fused by a
@@ -34,9 +36,16 @@ from typing import Optional
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 __all__ = ["PositionAwareFrustum", "plane_boundaries", "qkv_frustum_reference",
            "normalised_pixel_grid"]
+
+
+def _lift(k: Tensor, v: Tensor, s: Tensor) -> Tensor:
+    """softmax_d(k[c] s_d) v[c]: k, v [B, C, h, w], s [B, D] -> [B, C, D, h, w]."""
+    logits = k[:, :, None] * s[:, None, :, None, None]
+    return logits.softmax(dim=2) * v[:, :, None]
 
 
 def plane_boundaries(batch: int, num_planes: int, jitter: bool,
@@ -102,8 +111,11 @@ class PositionAwareFrustum(nn.Module):
         x = feat.permute(0, 2, 3, 1)                                  # [B, h, w, C]
         k = (self.to_k(x) * self.to_q.weight[:, 2]).permute(0, 3, 1, 2)  # K_c Wq[c, 2]
         v = self.to_v(x).permute(0, 3, 1, 2)
-        logits = k[:, :, None] * s[:, None, :, None, None].to(k.dtype)   # [B, C, D, h, w]
-        return logits.softmax(dim=2) * v[:, :, None]
+        s = s.to(k.dtype)
+        if torch.is_grad_enabled() and (k.requires_grad or v.requires_grad):
+            # autograd keeps only k, v, s; the lifting is recomputed in the backward
+            return checkpoint(_lift, k, v, s, use_reentrant=False)
+        return _lift(k, v, s)
 
     def _cat(self, feat: Tensor, s: Tensor) -> Tensor:
         B, C, h, w = feat.shape
