@@ -10,7 +10,7 @@ device; see :meth:`MonoNeRD.forward` for the keys and outputs).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Optional
 
 import torch
 from torch import nn
@@ -18,6 +18,7 @@ from torch import nn
 from mononerd.config import Config
 from mononerd.models.bev import BEVBackbone
 from mononerd.models.head import AnchorHead, kitti_lines
+from mononerd.models.imitation import FeatureImitation, inbox_mask
 from mononerd.models.representation import Representation
 
 __all__ = ["MonoNeRD", "count_parameters"]
@@ -39,9 +40,17 @@ class MonoNeRD(nn.Module):
     "depth" [B, H, W], "rgb" [B, 3, H, W] (rendered at the input resolution; None
     without the fields), "bev_density" [B, Y, X]}``. ``kitti_lines`` need ``crop``,
     ``scale`` and ``image_shape`` in the batch (the camera of each sample).
+
+    Feature imitation of a LiDAR teacher (LIGA-Stereo; optional, on when
+    ``model.loss.imitation > 0``): ``teacher`` is any module, with its weights loaded by
+    the user, whose ``teacher(batch)`` returns ``{"bev": [B, bev.channels, Y, X],
+    "volume": [B, channels, Z / pool_z, Y, X]}`` on this model's grid; it runs without
+    gradients and is not part of this model's parameters or state dict. Both student
+    features pass a 1x1 adapter and are regressed onto the teacher's inside the GT boxes
+    (:class:`mononerd.models.imitation.FeatureImitation`); the term is ``imitation``.
     """
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, teacher: Optional[nn.Module] = None):
         super().__init__()
         self.cfg = cfg
         m = cfg.model
@@ -50,16 +59,27 @@ class MonoNeRD(nn.Module):
         self.bev = BEVBackbone(m.channels * (nz // m.voxel.pool_z), m.bev.channels, m.bev.gn)
         self.head = AnchorHead(m.head, m.loss, m.voxel, m.bev.channels, (ny, nx))
         self.class_names = tuple(cfg.data.classes)
+        if m.loss.imitation and teacher is None:
+            raise ValueError("MonoNeRD: model.loss.imitation > 0 needs a teacher module")
+        self._teacher = [teacher.eval().requires_grad_(False)] if teacher is not None else []
+        if m.loss.imitation:
+            self.imitation_bev = FeatureImitation(m.bev.channels, 2)
+            self.imitation_volume = FeatureImitation(m.channels, 3)
 
     def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
         rep = self.representation(batch)
-        preds = self.head(self.bev(rep["volume"]))
+        bev = self.bev(rep["volume"])
+        preds = self.head(bev)
         if self.training:
             det_total, det_terms = self.head.loss(preds, batch["gt_boxes_lidar"],
                                                   batch["gt_classes"])
-            terms = {k: v.detach() for k, v in rep["losses"].items()}
+            losses = dict(rep["losses"])
+            if self._teacher and self.cfg.model.loss.imitation:
+                losses["imitation"] = self.cfg.model.loss.imitation * self._imitation(
+                    batch, bev, rep["volume"])
+            terms = {k: v.detach() for k, v in losses.items()}
             terms.update({k: v for k, v in det_terms.items() if k in ("cls", "loc", "dir", "iou")})
-            loss = det_total + sum(rep["losses"].values(), torch.zeros((), device=det_total.device))
+            loss = det_total + sum(losses.values(), torch.zeros((), device=det_total.device))
             return {"loss": loss, "losses": terms}
         dets = self.head.detect(preds)
         for b, det in enumerate(dets):
@@ -68,6 +88,15 @@ class MonoNeRD(nn.Module):
                                              batch["scale"][b], batch["image_shape"][b])
         return {"detections": dets, "depth": rep["depth"], "rgb": rep["rgb"],
                 "bev_density": rep.get("bev_density")}
+
+
+    def _imitation(self, batch: dict[str, Any], bev: torch.Tensor,
+                   volume: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            target = self._teacher[0](batch)
+        mask = inbox_mask(self.head.bev_centres, batch["gt_boxes_lidar"], batch["gt_classes"] > 0)
+        return (self.imitation_bev(bev, target["bev"], mask)
+                + self.imitation_volume(volume, target["volume"], mask))
 
 
 def count_parameters(model: MonoNeRD) -> dict[str, int]:

@@ -101,3 +101,45 @@ def test_batch_of_two_equals_two_batches_of_one(tiny_data):
     ones = [model(select(batch, i))["losses"] for i in range(2)]
     for k in ("rgb", "depth", "sdf"):
         torch.testing.assert_close(two[k], 0.5 * (ones[0][k] + ones[1][k]), rtol=1e-4, atol=1e-6)
+
+
+class _StandInTeacher(torch.nn.Module):
+    """A LiDAR-teacher stand-in: fixed random features of the student's shapes."""
+
+    def __init__(self, bev_shape, volume_shape):
+        super().__init__()
+        g = torch.Generator().manual_seed(0)
+        self.register_buffer("bev", torch.randn(bev_shape, generator=g))
+        self.register_buffer("volume", torch.randn(volume_shape, generator=g))
+
+    def forward(self, batch):
+        B = batch["image"].shape[0]
+        return {"bev": self.bev.expand(B, *self.bev.shape[1:]),
+                "volume": self.volume.expand(B, *self.volume.shape[1:])}
+
+
+def test_feature_imitation_of_a_teacher(tiny_data):
+    import pytest
+
+    cfg = tiny_config(**{"model.loss.imitation": 1.0})
+    with pytest.raises(ValueError, match="needs a teacher"):
+        MonoNeRD(cfg)
+    nz, ny, nx = 4 // 4, 24, 30  # the tiny grid: 4 heights pooled by 4, 24 x 30 cells
+    teacher = _StandInTeacher((1, 32, ny, nx), (1, 8, nz, ny, nx))
+    torch.manual_seed(0)
+    model = MonoNeRD(cfg, teacher=teacher).train()
+    assert not any(k.startswith("_teacher") for k in model.state_dict())
+    extra = sum(p.numel() for n, p in model.named_parameters() if n.startswith("imitation"))
+    assert extra == (32 * 32 + 32) + (8 * 8 + 8)  # the two 1x1 adapters
+    batch = make_batch(cfg, tiny_data)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    first = None
+    for _ in range(5):
+        out = model(batch)
+        assert "imitation" in out["losses"] and float(out["losses"]["imitation"]) > 0
+        first = float(out["losses"]["imitation"]) if first is None else first
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    assert float(model(batch)["losses"]["imitation"]) < first
+    assert teacher.bev.grad is None
