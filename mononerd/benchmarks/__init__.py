@@ -171,8 +171,7 @@ def _fmt(v: Optional[float], unit: str) -> str:
     return f"{v:.1f}" if v >= 10 else f"{v:.2f}"
 
 
-def format_table(rows: list[Row]) -> str:
-    """All rows as one Markdown table; columns are the union of the rows' keys."""
+def _one_table(rows: list[Row]) -> list[str]:
     cols: list[str] = []
     for r in rows:
         for c in r.values:
@@ -185,17 +184,30 @@ def format_table(rows: list[Row]) -> str:
         cells = [_fmt(r.values.get(c), r.unit) if c in r.values else "" for c in cols]
         lines.append(f"| {r.op} | {r.case} | {r.metric} | {r.unit} | " + " | ".join(cells)
                      + f" | {r.note} |")
-    return "\n".join(lines)
+    return lines
+
+
+def format_table(rows: list[Row]) -> str:
+    """Markdown: one table per op (rows grouped by ``op`` in the order they first
+    appear), each with only the columns its rows have."""
+    groups: dict[str, list[Row]] = {}
+    for r in rows:
+        groups.setdefault(r.op, []).append(r)
+    return "\n\n".join("\n".join(_one_table(g)) for g in groups.values())
 
 
 def collect(quick: bool = False, only: Optional[str] = None) -> list[Row]:
     import importlib
+    import sys
 
     rows: list[Row] = []
     for name in MODULES:
         if only and only not in name:
             continue
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
         rows += importlib.import_module(name).rows(quick=quick)
+        print(f"[bench] {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     return rows
 
 
