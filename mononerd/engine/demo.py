@@ -33,7 +33,8 @@ from mononerd.config import Config, load_config
 __all__ = ["QUICK_MAX_STEPS", "QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
 
 # The quick demo (``mononerd demo --quick``): config overrides (dotted keys) on top of
-# the config; target 1-2 minutes end to end on 2 CPU cores with the real model.
+# the config: 16 half-size frames, 2 epochs (12 steps); about 11 s end to end on 2 idle
+# CPU cores with the real model (a smoke test of the whole pipeline).
 # Keys under data.synthetic are dropped for configs without a synthetic dataset.
 QUICK_OVERRIDES: dict[str, Any] = {
     "data.synthetic.frames": 16,
@@ -228,7 +229,8 @@ def run_demo(
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="mononerd-demo", help="report folder (%(default)s)")
-    parser.add_argument("--quick", action="store_true", help="a 1-2 minute version")
+    parser.add_argument("--quick", action="store_true",
+                        help="the same pipeline on 16 small frames for 12 steps (seconds)")
     parser.add_argument("--config", default="synthetic", help="config (%(default)s)")
     parser.add_argument("--data", default=None, help="dataset folder (overrides data.root)")
     parser.add_argument("--device", default=None, choices=("cpu", "cuda"))
