@@ -78,3 +78,13 @@ def freeze_norm_stats(model: torch.nn.Module) -> None:
     for m in model.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
             m.eval()
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny tensors: one intra-op thread (several threads on a loaded 2-core machine are
+    20x slower on them)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

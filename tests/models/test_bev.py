@@ -6,15 +6,7 @@ import torch.nn.functional as F
 
 from mononerd.models.bev import BEVBackbone, height_compression
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one intra-op thread (several threads on a loaded 2-core machine are
-    20x slower here)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _count(m):

@@ -28,15 +28,7 @@ from mononerd.models.head import (
 )
 from mononerd.models.imitation import FeatureImitation, inbox_mask
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one intra-op thread (several threads on a loaded 2-core machine are
-    20x slower here)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 CAR = AnchorConfig("Car", (3.9, 1.6, 1.56), (0.0, 1.57), -1.78, 0.6, 0.45)
