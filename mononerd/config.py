@@ -260,7 +260,8 @@ class TrainConfig:
     """Optimisation (the paper's KITTI schedule): AdamW, a cosine warm-up from
     ``lr / warmup_div`` to ``lr`` over ``warmup_epochs``, then ``lr`` times
     ``lr_decay`` after each epoch in ``decay_epochs``. ``batch_size`` is per process.
-    ``grad_clip``: max gradient norm (None: no clipping, as the released runs)."""
+    ``grad_clip``: max gradient norm (None: no clipping, as the released runs; on the
+    synthetic demo clipping at 10 trained clearly worse, see the README)."""
 
     epochs: int = 60
     batch_size: int = 1
