@@ -275,8 +275,8 @@ def _background(bg_value, K, dtype, device) -> Tensor:
     if isinstance(bg_value, (int, float)):
         return torch.full((K,), float(bg_value), dtype=dtype, device=device)
     if isinstance(bg_value, torch.Tensor):
-        if bg_value.dim() == 0:
-            return bg_value.to(device=device, dtype=dtype).expand(K).contiguous()
+        if bg_value.dim() == 0:  # a constant like the [K] form: no gradient on any backend
+            return bg_value.detach().to(device=device, dtype=dtype).expand(K).contiguous()
         if bg_value.shape != (K,):
             raise ValueError(f"{_OP}: bg_value must be a float or a tensor of shape [K] = "
                              f"[{K}], got shape {tuple(bg_value.shape)}")
@@ -319,6 +319,8 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     values, t, ray_norm, field, sdf_mode, beta, bg, bgd, be = _validate(
         values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backend)
     t, ray_norm, bgd = t.detach(), ray_norm.detach(), bgd.detach()
+    if field.numel() == 0:  # no ray (B, H or W = 0): the reference returns the empty outputs
+        be = "torch"
     if be == "torch":
         sigma = sdf_to_density(field, beta) if sdf_mode else field
         return volume_render_reference(values, t, ray_norm, sigma, bg, bgd, return_weights)

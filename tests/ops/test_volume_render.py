@@ -306,6 +306,35 @@ def test_background_options(backend):
     assert torch.equal(a.values, b.values) and torch.equal(a.depth, b.depth)
 
 
+@pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
+@pytest.mark.parametrize("shape", [(), (3,)], ids=["0-dim", "[K]"])
+def test_background_is_a_constant(backend, shape):
+    """bg_value is documented as a constant: no gradient reaches it, in either form."""
+    dev = device_for(backend)
+    case = make_case(device=dev)
+    bg = torch.full(shape, 0.3, device=dev, requires_grad=True)
+    out = volume_render(case["values"], case["t"], case["ray_norm"], sdf=case["sdf"],
+                        beta=case["beta"], bg_value=bg, backend=backend)
+    assert not out.values.requires_grad or bg.grad is None
+    if out.values.requires_grad:
+        out.values.sum().backward()
+    assert bg.grad is None
+
+
+@pytest.mark.parametrize("backend", ["auto", *FUSED_BACKENDS])
+@pytest.mark.parametrize("B,H,W", [(0, 2, 5), (1, 0, 5), (2, 3, 0)])
+def test_empty_batch_or_image(backend, B, H, W):
+    dev = device_for(backend)
+    sdf = torch.zeros(B, 4, H, W, device=dev, requires_grad=True)
+    values = torch.zeros(B, 3, 4, H, W, device=dev, requires_grad=True)
+    t = torch.linspace(2.0, 6.0, 5, device=dev).expand(B, 5)
+    out = volume_render(values, t, torch.ones(B, H, W, device=dev), sdf=sdf,
+                        beta=torch.tensor(0.1, device=dev), backend=backend)
+    assert out.values.shape == (B, 3, H, W) and out.depth.shape == (B, H, W)
+    (out.values.sum() + out.depth.sum()).backward()
+    assert sdf.grad.shape == sdf.shape and values.grad.shape == values.shape
+
+
 def test_weights_without_values_grad():
     """Only sdf needs a gradient: values get none, sdf gets the right one."""
     case = make_case()
