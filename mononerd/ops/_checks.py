@@ -23,8 +23,10 @@ def check_tensor(
     dtype: Optional[torch.dtype] = None,
     device: Optional[torch.device] = None,
     floating: bool = True,
+    like: str = "the other inputs",
 ) -> torch.Tensor:
-    """Check type, rank, dtype and device of one tensor argument."""
+    """Check type, rank, dtype and device of one tensor argument. ``like`` names the
+    argument that ``dtype`` and ``device`` were taken from (it appears in the message)."""
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{op}: {name} must be a torch.Tensor of shape {shape_doc}, "
                         f"got {type(x).__name__}")
@@ -34,21 +36,23 @@ def check_tensor(
     if floating and x.dtype not in FLOAT_DTYPES:
         raise TypeError(f"{op}: {name} must be float32 or float64, got {x.dtype}")
     if dtype is not None and x.dtype != dtype:
-        raise TypeError(f"{op}: {name} must have dtype {dtype} (like the other inputs), "
+        raise TypeError(f"{op}: {name} must have dtype {dtype} (like {like}), "
                         f"got {x.dtype}")
     if device is not None and x.device != device:
-        raise ValueError(f"{op}: {name} must be on device {device} (like the other inputs), "
+        raise ValueError(f"{op}: {name} must be on device {device} (like {like}), "
                          f"got {x.device}")
     return x
 
 
 def check_dims(op: str, name: str, x: torch.Tensor, expected: Sequence[Optional[int]],
-               shape_doc: str) -> None:
-    """Check sizes against ``expected`` (None = any size)."""
+               shape_doc: str, source: Optional[str] = None) -> None:
+    """Check sizes against ``expected`` (None = any size). ``source`` names the argument
+    (and its shape) the expected sizes come from, so a mismatch names both."""
     for i, (got, want) in enumerate(zip(x.shape, expected)):
         if want is not None and got != want:
-            raise ValueError(f"{op}: {name} must have shape {shape_doc}; dimension {i} is "
-                             f"{got}, expected {want} (got shape {tuple(x.shape)})")
+            frm = f", sizes taken from {source}" if source else ""
+            raise ValueError(f"{op}: {name} must have shape {shape_doc}{frm}; dimension {i} "
+                             f"is {got}, expected {want} (got shape {tuple(x.shape)})")
 
 
 def unit_last_stride(x: torch.Tensor) -> torch.Tensor:

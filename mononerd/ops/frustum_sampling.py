@@ -384,9 +384,10 @@ def _check_volume(op: str, name: str, x: object, shape_doc: str, *, dtype=None,
     return x
 
 
-def _check_proj(op: str, proj: object, B: int, dtype, device) -> Tensor:
-    proj = check_tensor(op, "proj", proj, 3, "[B, 3, 4]", dtype=dtype, device=device)
-    check_dims(op, "proj", proj, (B, 3, 4), f"[B, 3, 4] = [{B}, 3, 4]")
+def _check_proj(op: str, proj: object, B: int, dtype, device, like: str) -> Tensor:
+    proj = check_tensor(op, "proj", proj, 3, "[B, 3, 4]", dtype=dtype, device=device,
+                        like=like)
+    check_dims(op, "proj", proj, (B, 3, 4), f"[B, 3, 4] = [{B}, 3, 4]", like)
     return proj
 
 
@@ -454,11 +455,12 @@ def frustum_to_voxel(features: Tensor, proj: Tensor, image_size: tuple[float, fl
     dtype, device = features.dtype, features.device
     if density is not None:
         density = check_tensor(_OP_V, "density", density, 5, "[B, 1, D, Hf, Wf]", dtype=dtype,
-                               device=device)
+                               device=device, like=f"features ({dtype})")
         check_dims(_OP_V, "density", density, (B, 1, D, Hf, Wf),
                    f"[B, 1, D, Hf, Wf] = [{B}, 1, {D}, {Hf}, {Wf}] (one channel, the "
-                   f"frustum of features)")
-    proj = _check_proj(_OP_V, proj, B, dtype, device)
+                   f"frustum of features)", f"features of shape {tuple(features.shape)}")
+    proj = _check_proj(_OP_V, proj, B, dtype, device,
+                       f"features ({dtype}, shape {tuple(features.shape)})")
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"{_OP_V}: grid must be a mononerd.ops.VoxelGrid, got "
                         f"{type(grid).__name__}")
@@ -469,7 +471,7 @@ def frustum_to_voxel(features: Tensor, proj: Tensor, image_size: tuple[float, fl
                 f"{getattr(cam_from_grid, 'shape', type(cam_from_grid).__name__)}")
         nd = cam_from_grid.dim()
         check_tensor(_OP_V, "cam_from_grid", cam_from_grid, nd, "[4, 4] or [B, 4, 4]",
-                     dtype=dtype, device=device)
+                     dtype=dtype, device=device, like=f"features ({dtype})")
         want = (4, 4) if nd == 2 else (B, 4, 4)
         check_dims(_OP_V, "cam_from_grid", cam_from_grid, want,
                    f"[4, 4] or [B, 4, 4] = [{B}, 4, 4]")
@@ -505,9 +507,11 @@ def sample_frustum(volume: Tensor, points: Tensor, proj: Tensor,
     volume = _check_volume(_OP_S, "volume", volume, "[B, C, D, Hf, Wf]")
     B, C = volume.shape[:2]
     dtype, device = volume.dtype, volume.device
-    points = check_tensor(_OP_S, "points", points, 3, "[B, N, 3]", dtype=dtype, device=device)
-    check_dims(_OP_S, "points", points, (B, None, 3), f"[B, N, 3] = [{B}, N, 3]")
-    proj = _check_proj(_OP_S, proj, B, dtype, device)
+    like = f"volume ({dtype}, shape {tuple(volume.shape)})"
+    points = check_tensor(_OP_S, "points", points, 3, "[B, N, 3]", dtype=dtype, device=device,
+                          like=like)
+    check_dims(_OP_S, "points", points, (B, None, 3), f"[B, N, 3] = [{B}, N, 3]", like)
+    proj = _check_proj(_OP_S, proj, B, dtype, device, like)
     image_size, depth_range, be = _check_common(_OP_S, image_size, depth_range, backend, device)
     proj, points = proj.detach(), points.detach()
     if be == "torch":

@@ -228,17 +228,19 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     if D < 1:
         raise ValueError(f"{_OP}: {field_name} must have D >= 1 planes, got shape "
                          f"{tuple(field.shape)}")
-    t = check_tensor(_OP, "t", t, 2, "[B, D+1]", dtype=dtype, device=device)
-    check_dims(_OP, "t", t, (B, D + 1), f"[B, D+1] = [{B}, {D + 1}]")
+    src = f"{field_name} of shape {tuple(field.shape)}"
+    like = f"{field_name}"
+    t = check_tensor(_OP, "t", t, 2, "[B, D+1]", dtype=dtype, device=device, like=like)
+    check_dims(_OP, "t", t, (B, D + 1), f"[B, D+1] = [{B}, {D + 1}]", src)
     ray_norm = check_tensor(_OP, "ray_norm", ray_norm, 3, "[B, H, W]", dtype=dtype,
-                            device=device)
-    check_dims(_OP, "ray_norm", ray_norm, (B, H, W), f"[B, H, W] = [{B}, {H}, {W}]")
+                            device=device, like=like)
+    check_dims(_OP, "ray_norm", ray_norm, (B, H, W), f"[B, H, W] = [{B}, {H}, {W}]", src)
     K = 0
     if values is not None:
         values = check_tensor(_OP, "values", values, 5, "[B, K, D, H, W]", dtype=dtype,
-                              device=device)
+                              device=device, like=like)
         check_dims(_OP, "values", values, (B, None, D, H, W), f"[B, K, D, H, W] = "
-                   f"[{B}, K, {D}, {H}, {W}]")
+                   f"[{B}, K, {D}, {H}, {W}]", src)
         K = values.shape[1]
         if K < 1:
             raise ValueError(f"{_OP}: values must have K >= 1 channels, got shape "

@@ -624,3 +624,25 @@ def test_torch_compile_fullgraph():
     torch.testing.assert_close(got, ref)
     for a, b in zip(torch.autograd.grad(got, [f, d]), torch.autograd.grad(ref, [f, d])):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("backend", ["auto", "torch", "cpp", "triton"])
+def test_mismatch_errors_name_both_arguments(backend):
+    from mononerd.ops import VoxelGrid, frustum_to_voxel, sample_frustum
+
+    grid = VoxelGrid((0, 1), (0, 1), (0, 1), 0.5)
+    f64 = torch.rand(1, 2, 3, 4, 5, dtype=torch.float64)
+    with pytest.raises(TypeError, match=r"proj must have dtype torch.float64 \(like features "
+                                        r"\(torch.float64, shape \(1, 2, 3, 4, 5\)\)\)"):
+        frustum_to_voxel(f64, torch.rand(1, 3, 4), (10.0, 10.0), (2.0, 5.0), grid,
+                         density=torch.rand(1, 1, 3, 4, 5, dtype=torch.float64), backend=backend)
+    with pytest.raises(ValueError, match=r"density must have shape .*sizes taken from features "
+                                         r"of shape \(1, 2, 3, 4, 5\)"):
+        frustum_to_voxel(f64, torch.rand(1, 3, 4, dtype=torch.float64), (10.0, 10.0), (2.0, 5.0),
+                         grid, density=torch.rand(1, 1, 2, 4, 5, dtype=torch.float64),
+                         backend=backend)
+    with pytest.raises(ValueError, match=r"points must have shape \[B, N, 3\] = \[1, N, 3\], "
+                                         r"sizes taken from volume"):
+        sample_frustum(f64, torch.rand(2, 5, 3, dtype=torch.float64),
+                       torch.rand(1, 3, 4, dtype=torch.float64), (10.0, 10.0), (2.0, 5.0),
+                       backend=backend)

@@ -585,3 +585,20 @@ def test_property_cpp_matches_reference(B, K, D, H, W, seed, surface, log_beta, 
         tol = max(TOL32, 4.0 * rel_err(r, x))
         assert close(a, x, tol), (rel_err(a, x), rel_err(r, x))
     assert_parity(case64, "cpp", tol=1e-10, **kw)
+
+
+@pytest.mark.parametrize("backend", ["auto", "torch", "cpp", "triton"])
+def test_mismatch_errors_name_both_arguments(backend):
+    """A size inferred from one argument and checked on another names both, with shapes."""
+    with pytest.raises(ValueError, match=r"t must have shape \[B, D\+1\] = \[2, 6\], sizes "
+                                         r"taken from sdf of shape \(2, 5, 4, 5\)"):
+        volume_render(torch.rand(2, 3, 6, 4, 5), torch.rand(2, 7), torch.ones(2, 4, 5),
+                      sdf=torch.rand(2, 5, 4, 5), beta=torch.tensor(0.1), backend=backend)
+    with pytest.raises(ValueError, match=r"ray_norm must have shape \[B, H, W\] = \[2, 3, 5\], "
+                                         r"sizes taken from density of shape \(2, 6, 3, 5\)"):
+        volume_render(None, torch.rand(2, 7), torch.ones(2, 4, 5),
+                      density=torch.rand(2, 6, 3, 5), backend=backend)
+    with pytest.raises(TypeError, match=r"t must have dtype torch.float64 \(like sdf\)"):
+        volume_render(None, torch.rand(1, 3), torch.ones(1, 2, 2, dtype=torch.float64),
+                      sdf=torch.rand(1, 2, 2, 2, dtype=torch.float64),
+                      beta=torch.tensor(0.1), backend=backend)
