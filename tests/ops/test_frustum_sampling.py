@@ -628,8 +628,6 @@ def test_torch_compile_fullgraph():
 
 @pytest.mark.parametrize("backend", ["auto", "torch", "cpp", "triton"])
 def test_mismatch_errors_name_both_arguments(backend):
-    from mononerd.ops import VoxelGrid, frustum_to_voxel, sample_frustum
-
     grid = VoxelGrid((0, 1), (0, 1), (0, 1), 0.5)
     f64 = torch.rand(1, 2, 3, 4, 5, dtype=torch.float64)
     with pytest.raises(TypeError, match=r"proj must have dtype torch.float64 \(like features "
