@@ -13,7 +13,7 @@
 // below which exp underflows to 0 in the working precision), D if none; pstop =
 // P_kstop (P_D if kstop == D). Both are per-pixel forward outputs, so the
 // backward replays the ray backwards from kstop with
-//   T_k = exp(-P_k),  P_k = P_{k+1} - tau_k  (accumulated in double),
+//   T_k = exp(-P_k),  P_k = P_{k+1} - tau_k  (a compensated hi + lo pair in T),
 //   R_k = alpha_k e_k + (1 - alpha_k) R_{k+1}            (stable, convex)
 //   dL/dtau_k = T_{k+1} (e_k - R_{k+1})
 // where e_k = dL/dw_k is the upstream gradient seen by weight k. Nothing per

@@ -103,9 +103,18 @@ def assert_parity(case, backend, tol=TOL32, ref_dtype=None, beta_tol=None, **kw)
 def test_parity_random_sdf(backend, seed):
     g = torch.Generator().manual_seed(100 + seed)
     B, K, D, H, W = (int(x) for x in torch.randint(1, 6, (5,), generator=g))
-    W += 60 * seed  # crosses the C++ tile size (64)
+    W += 60 * seed  # up to 125 pixels: one C++ backward tile (kTile = 320)
     case = make_case(B, K, D + 1, H, W, seed=seed, device=device_for(backend))
     assert_parity(case, backend)
+
+
+@pytest.mark.parametrize("W", [321, 700])
+def test_parity_cpp_backward_over_several_tiles(W):
+    """The C++ backward works in tiles of 320 pixels along W: a row of 321 (one pixel in the
+    second tile) and of 700 (a partial third tile)."""
+    case = make_case(2, 3, 5, 2, W, seed=W)
+    assert_parity(case, "cpp")
+    assert_parity(case, "cpp", ref_dtype=torch.float64)
 
 
 @pytest.mark.parametrize("backend", FUSED_BACKENDS)
