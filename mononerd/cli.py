@@ -16,7 +16,7 @@ from typing import Optional, Sequence
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("mononerd.cli", "report the available backends; --params CONFIG: parameter counts"),
-    "bench": ("mononerd.benchmarks", "run the kernel benchmarks and print the table"),
+    "bench": ("mononerd.benchmarks", "run the benchmarks (kernels, boxes, the detector)"),
     "make-synthetic": ("mononerd.data.synthetic", "write a synthetic KITTI-format dataset"),
     "eval-kitti": ("mononerd.eval.kitti", "official KITTI 3D detection evaluation (AP R40/R11)"),
     "train": ("mononerd.engine.trainer", "train a config (checkpoints, resume, torchrun DDP)"),
