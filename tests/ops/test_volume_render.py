@@ -222,14 +222,28 @@ def test_batch_items_have_their_own_planes(backend):
     case = make_case(B=3, device=device_for(backend))
     assert not torch.equal(case["t"][0], case["t"][1])
     assert_parity(case, backend)
-    # each batch item equals a B=1 render of it
-    full = volume_render(case["values"], case["t"], case["ray_norm"], sdf=case["sdf"],
-                         beta=case["beta"], backend=backend)
+    # each batch item equals a B=1 render of it: every output and every input gradient
+    # (dL/dbeta of the batch is the sum of the items')
+    def run(sl):
+        values = case["values"][sl].detach().requires_grad_()
+        sdf = case["sdf"][sl].detach().requires_grad_()
+        beta = case["beta"].detach().requires_grad_()
+        out = volume_render(values, case["t"][sl], case["ray_norm"][sl], sdf=sdf, beta=beta,
+                            return_weights=True, backend=backend)
+        loss = (out.values * 0.7).sum() + (out.depth * 0.01).sum() + (out.weights * 0.3).sum()
+        return out, torch.autograd.grad(loss, [values, sdf, beta])
+
+    full, gfull = run(slice(None))
+    gbeta = 0.0
     for b in range(3):
-        one = volume_render(case["values"][b:b + 1], case["t"][b:b + 1],
-                            case["ray_norm"][b:b + 1], sdf=case["sdf"][b:b + 1],
-                            beta=case["beta"], backend=backend)
-        assert torch.allclose(full.depth[b], one.depth[0], rtol=1e-6, atol=1e-6)
+        one, gone = run(slice(b, b + 1))
+        for name in ("values", "depth", "opacity", "weights"):
+            torch.testing.assert_close(getattr(full, name)[b], getattr(one, name)[0],
+                                       rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(gfull[0][b], gone[0][0], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(gfull[1][b], gone[1][0], rtol=1e-5, atol=1e-6)
+        gbeta = gbeta + gone[2]
+    torch.testing.assert_close(gfull[2], gbeta, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.parametrize("backend", FUSED_BACKENDS)
