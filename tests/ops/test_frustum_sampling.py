@@ -644,3 +644,28 @@ def test_mismatch_errors_name_both_arguments(backend):
         sample_frustum(f64, torch.rand(2, 5, 3, dtype=torch.float64),
                        torch.rand(1, 3, 4, dtype=torch.float64), (10.0, 10.0), (2.0, 5.0),
                        backend=backend)
+
+
+@pytest.mark.parametrize("with_points", [False, True], ids=["frustum_to_voxel", "sample_frustum"])
+def test_opcheck_custom_ops(with_points):
+    """Schema, fake kernels, autograd registration and the traced backward of the fused op
+    (both public ops go through it: voxel grid or points)."""
+    from mononerd.ops.frustum_sampling import _compose, _fused_forward
+
+    torch.manual_seed(0)
+    f = torch.randn(1, 2, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    d = None if with_points else torch.randn(1, 1, 3, 4, 5, dtype=torch.float64,
+                                             requires_grad=True)
+    P = torch.tensor([[[4.0, 0, 8.0, 0], [0, 4.0, 6.0, 0], [0, 0, 1.0, 0]]], dtype=torch.float64)
+    if with_points:
+        pts = torch.rand(1, 7, 3, dtype=torch.float64) * 3 + torch.tensor([0.0, 0.0, 2.5],
+                                                                           dtype=torch.float64)
+        args = (f, None, _compose(P, None), pts, [1, 1, 7], [0.0] * 3, [1.0] * 3, [13.0, 17.0],
+                [2.0, 6.0], "cpp")
+    else:
+        grid = VoxelGrid((2, 6), (-2, 2), (-1, 1), 1.0)
+        args = (f, d, _compose(P, default_cam_from_grid(torch.float64)), None, list(grid.shape),
+                list(grid.origin), list(grid.voxel_size), [13.0, 17.0], [2.0, 6.0], "cpp")
+    torch.library.opcheck(_fused_forward, args,
+                          test_utils=("test_schema", "test_faketensor",
+                                      "test_autograd_registration", "test_aot_dispatch_dynamic"))

@@ -433,7 +433,7 @@ def test_opcheck_custom_ops():
             case["beta"], case["t"], case["ray_norm"], bg, bgd, True, "cpp")
     torch.library.opcheck(_fused_forward, args,
                           test_utils=("test_schema", "test_faketensor",
-                                      "test_aot_dispatch_dynamic"))
+                                      "test_autograd_registration", "test_aot_dispatch_dynamic"))
 
 
 def test_torch_compile_fullgraph():
