@@ -34,6 +34,21 @@ struct Box {
 struct Bounds {
   std::vector<double> x, xmin, xmax, ymin, ymax, bot, top;
   explicit Bounds(int64_t n) : x(n), xmin(n), xmax(n), ymin(n), ymax(n), bot(n), top(n) {}
+  // The bounds reordered: entry p of the result is entry order[p] of this.
+  Bounds permuted(const std::vector<int64_t>& order) const {
+    Bounds b(static_cast<int64_t>(order.size()));
+    for (size_t p = 0; p < order.size(); ++p) {
+      const int64_t i = order[p];
+      b.x[p] = x[i];
+      b.xmin[p] = xmin[i];
+      b.xmax[p] = xmax[i];
+      b.ymin[p] = ymin[i];
+      b.ymax[p] = ymax[i];
+      b.bot[p] = bot[i];
+      b.top[p] = top[i];
+    }
+    return b;
+  }
 };
 
 // The boxes' bounds sorted by x centre, for range queries: a box whose bounding box
@@ -43,22 +58,13 @@ struct Sweep {
   Bounds b;
   std::vector<int64_t> id;
   double reach = 0.0;
-  explicit Sweep(const Bounds& in) : b(in.x.size()), id(in.x.size()) {
-    const int64_t n = static_cast<int64_t>(in.x.size());
+  explicit Sweep(const Bounds& in) : b(0), id(in.x.size()) {
     std::iota(id.begin(), id.end(), int64_t(0));
     std::stable_sort(id.begin(), id.end(),
                      [&](int64_t i, int64_t j) { return in.x[i] < in.x[j]; });
-    for (int64_t p = 0; p < n; ++p) {
-      const int64_t i = id[p];
-      b.x[p] = in.x[i];
-      b.xmin[p] = in.xmin[i];
-      b.xmax[p] = in.xmax[i];
-      b.ymin[p] = in.ymin[i];
-      b.ymax[p] = in.ymax[i];
-      b.bot[p] = in.bot[i];
-      b.top[p] = in.top[i];
-      reach = std::max(reach, std::max(in.x[i] - in.xmin[i], in.xmax[i] - in.x[i]));
-    }
+    b = in.permuted(id);
+    for (size_t p = 0; p < id.size(); ++p)
+      reach = std::max(reach, std::max(b.x[p] - b.xmin[p], b.xmax[p] - b.x[p]));
   }
   // [lo, hi): the positions whose centre lies in [xmin - reach, xmax + reach].
   void range(double xmin, double xmax, int64_t* lo, int64_t* hi) const {
@@ -259,21 +265,12 @@ py::array_t<int64_t> nms_typed(const py::array& boxes_arr, const py::array& scor
     std::iota(order.begin(), order.end(), int64_t(0));
     std::stable_sort(order.begin(), order.end(),
                      [&](int64_t i, int64_t j) { return sv(i) > sv(j); });
-    Bounds all(N), bs(N);
+    Bounds all(N);
     // (serial below 2^15 boxes: a parallel region costs more than the sines)
     const std::vector<Box> unsorted = prepare(bv, &all, N < (1 << 15) ? 1 : num_threads);
     std::vector<Box> B(N);  // in score order: box k has rank k
-    for (int64_t k = 0; k < N; ++k) {
-      const int64_t i = order[k];
-      B[k] = unsorted[i];
-      bs.x[k] = all.x[i];
-      bs.xmin[k] = all.xmin[i];
-      bs.xmax[k] = all.xmax[i];
-      bs.ymin[k] = all.ymin[i];
-      bs.ymax[k] = all.ymax[i];
-      bs.bot[k] = all.bot[i];
-      bs.top[k] = all.top[i];
-    }
+    for (int64_t k = 0; k < N; ++k) B[k] = unsorted[order[k]];
+    const Bounds bs = all.permuted(order);
     const Sweep sw(bs);  // sw.id: ranks
     std::vector<uint8_t> removed(N, 0);
     uint8_t hit[kBlock];

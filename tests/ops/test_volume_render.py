@@ -336,12 +336,11 @@ def test_background_is_a_constant(backend, shape):
     dev = device_for(backend)
     case = make_case(device=dev)
     bg = torch.full(shape, 0.3, device=dev, requires_grad=True)
-    out = volume_render(case["values"], case["t"], case["ray_norm"], sdf=case["sdf"],
+    values = case["values"].clone().requires_grad_()
+    out = volume_render(values, case["t"], case["ray_norm"], sdf=case["sdf"],
                         beta=case["beta"], bg_value=bg, backend=backend)
-    assert not out.values.requires_grad or bg.grad is None
-    if out.values.requires_grad:
-        out.values.sum().backward()
-    assert bg.grad is None
+    out.values.sum().backward()
+    assert values.grad is not None and bg.grad is None
 
 
 @pytest.mark.parametrize("backend", ["auto", *FUSED_BACKENDS])
