@@ -1,5 +1,7 @@
 # MonoNeRD on KITTI (the paper's setting; the authors' mononerd.3d-and-bev config
-# without the optional LiDAR-teacher imitation and 2D auxiliary head).
+# with the optional LiDAR-teacher imitation and 2D auxiliary head switched off; their
+# config trains with both: loss.aux_2d: 1.0 switches the 2D head on, model.aux_2d holds
+# its settings).
 name: kitti
 data:
   root: data/kitti
@@ -76,6 +78,25 @@ model:
     dir: 0.2
     iou: 1.0
     code_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    imitation: 0.0            # > 0 needs a LiDAR teacher module (Python API)
+    aux_2d: 0.0               # > 0 switches the 2D auxiliary head on (the authors: 1.0)
+  aux_2d:                     # the authors' ATSSAdvHead settings
+    branch: [128, 32]
+    fpn_channels: 64
+    num_levels: 5             # strides 4, 8, 16, 32, 64
+    stacked_convs: 4
+    feat_channels: 64
+    anchor_scale: 16.0
+    target_stds: [0.1, 0.1, 0.2, 0.2]
+    topk: 9
+    use_3d_center: true
+    cls_weight: 1.0
+    bbox_weight: 2.0
+    centerness_weight: 1.0
+    score_threshold: 0.05
+    nms_threshold: 0.6
+    nms_pre: 1000
+    max_per_image: 100
 train:
   epochs: 60
   batch_size: 1              # per GPU; the paper trains on 4 GPUs

@@ -211,6 +211,36 @@ class HeadConfig:
 
 
 @dataclass
+class Aux2DConfig:
+    """The optional 2D auxiliary head of LIGA-Stereo (on when ``loss.aux_2d > 0``): the
+    neck's ``rpnconv`` branch (3x3 convs to ``branch`` widths, GN, ReLU) on the 512-channel
+    SPP + stage map, an FPN to ``fpn_channels`` with ``num_levels`` outputs (strides 4, 8,
+    ...), and an ATSS head (``stacked_convs`` GN towers of ``feat_channels``, one square
+    anchor of side ``anchor_scale x stride`` per location, ATSS with ``topk`` candidates per
+    level around the projected 3D box centre when ``use_3d_center``); losses: sigmoid focal
+    (``loss.focal_alpha`` / ``focal_gamma``) x ``cls_weight``, GIoU x ``bbox_weight``,
+    centerness BCE x ``centerness_weight``; post-processing: ``nms_pre`` per level,
+    ``score_threshold``, class-wise NMS at ``nms_threshold``, ``max_per_image``."""
+
+    branch: tuple[int, int] = (128, 32)
+    fpn_channels: int = 64
+    num_levels: int = 5
+    stacked_convs: int = 4
+    feat_channels: int = 64
+    anchor_scale: float = 16.0
+    target_stds: tuple[float, float, float, float] = (0.1, 0.1, 0.2, 0.2)
+    topk: int = 9
+    use_3d_center: bool = True
+    cls_weight: float = 1.0
+    bbox_weight: float = 2.0
+    centerness_weight: float = 1.0
+    score_threshold: float = 0.05
+    nms_threshold: float = 0.6
+    nms_pre: int = 1000
+    max_per_image: int = 100
+
+
+@dataclass
 class LossConfig:
     """Loss weights (paper "Loss Function"; detection weights of LIGA-Stereo).
     A weight of 0 switches its term off (it is then not computed)."""
@@ -250,6 +280,7 @@ class ModelConfig:
     bev: BEVConfig = field(default_factory=BEVConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    aux_2d: Aux2DConfig = field(default_factory=Aux2DConfig)
 
 
 # --------------------------------------------------------------------------- training

@@ -19,12 +19,14 @@ Layers (the authors' KITTI configuration; parameter counts in ``tests/models``):
   GroupNorm, ReLU and 1x1 conv only at the kept pixels, with the GroupNorm statistics
   taken over the full-resolution map as in the definition.
 
-The 2D auxiliary head's extra neck branch of the authors (``rpnconv``) is not built.
+The authors' ``rpnconv`` branch of the neck feeds only the optional 2D auxiliary head and
+lives with it (:mod:`mononerd.models.aux2d`); ``ImageBackbone(image, return_context=True)``
+also returns its input, the 512-channel concatenation map.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -111,6 +113,7 @@ class Neck(nn.Module):
                           nn.ReLU())
             for p in spp_pools)
         concat = spp_channels * len(spp_pools) + sum(quarter)
+        self.context_channels = concat
         u0, u1 = upconv
         self.up_conv = nn.ModuleList([_conv_bn(concat, u0, 3), _conv_bn(u0, u1, 3)])
         self.up_redir = nn.ModuleList([_conv_bn(half, u0, 3), _conv_bn(img, u1, 3)])
@@ -119,12 +122,18 @@ class Neck(nn.Module):
         self.last_proj = nn.Conv2d(out_channels, out_channels, 1, bias=False)
         self.stride = 4
 
-    def _upconv(self, image: Tensor, stages: list[Tensor]) -> Tensor:
-        """The upconv module's full-resolution output [B, upconv[1], H, W]."""
+    def context(self, stages: list[Tensor]) -> Tensor:
+        """The last three stages and the SPP branches concatenated at H/4 x W/4
+        [B, 3 x 128 + 4 x 32 = 512, H/4, W/4] (the input of the upconv and of the 2D
+        auxiliary head's branch)."""
         shape = stages[-1].shape[-2:]
         spp = [F.interpolate(branch(stages[-1]), shape, mode="bilinear", align_corners=True)
                for branch in self.spp]
-        x = torch.cat([*stages[-3:], *spp], dim=1)
+        return torch.cat([*stages[-3:], *spp], dim=1)
+
+    def _upconv(self, image: Tensor, stages: list[Tensor], x: Tensor) -> Tensor:
+        """The upconv module's full-resolution output [B, upconv[1], H, W] from the
+        context map ``x``."""
         for conv, redir, skip in zip(self.up_conv, self.up_redir, (stages[0], image)):
             up = F.interpolate(conv(x), scale_factor=2.0, mode="bilinear", align_corners=False)
             x = F.relu(up + redir(skip))
@@ -133,14 +142,19 @@ class Neck(nn.Module):
     def forward_full_resolution(self, image: Tensor, stages: list[Tensor]) -> Tensor:
         """The authors' definition: the whole neck at the input resolution, then nearest
         x0.25 (rows and columns 0, 4, 8, ...)."""
-        y = self.last_proj(F.relu(self.last_norm(self.last_conv(self._upconv(image, stages)))))
+        x = self._upconv(image, stages, self.context(stages))
+        y = self.last_proj(F.relu(self.last_norm(self.last_conv(x))))
         return F.interpolate(y, scale_factor=1.0 / self.stride, mode="nearest")
 
-    def forward(self, image: Tensor, stages: list[Tensor]) -> Tensor:
+    def forward(self, image: Tensor, stages: list[Tensor],
+                context: Optional[Tensor] = None) -> Tensor:
         """Same function as :meth:`forward_full_resolution`; the GroupNorm normalises the
         kept pixels with statistics over the whole map, so ReLU and the 1x1 conv run on
-        1/16 of the pixels."""
-        y = self.last_conv(self._upconv(image, stages))
+        1/16 of the pixels. ``context``: :meth:`context` of ``stages`` when the caller
+        has it already."""
+        if context is None:
+            context = self.context(stages)
+        y = self.last_conv(self._upconv(image, stages, context))
         s = self.stride
         kept = y[:, :, ::s, ::s]
         gn = self.last_norm
@@ -171,12 +185,18 @@ class ImageBackbone(nn.Module):
         self.stride = 4
         self.out_channels = out_channels
 
-    def forward(self, image: Tensor) -> Tensor:
+    def forward(self, image: Tensor, return_context: bool = False):
+        """F_2D [B, out_channels, H/4, W/4]; with ``return_context`` the pair
+        ``(F_2D, context)``, ``context`` the neck's 512-channel map at H/4 x W/4
+        (:meth:`Neck.context`, the 2D auxiliary head's input)."""
         H, W = image.shape[-2:]
         if H % self.stride or W % self.stride:
             raise ValueError(f"ImageBackbone: the image size must be a multiple of "
                              f"{self.stride}, got {H} x {W}")
-        return self.neck(image, self.resnet(image))
+        stages = self.resnet(image)
+        context = self.neck.context(stages)
+        feat = self.neck(image, stages, context)
+        return (feat, context) if return_context else feat
 
 
 def load_torchvision_resnet(resnet: ResNet, path: str) -> dict[str, list[str]]:

@@ -37,7 +37,6 @@ from typing import Optional, Sequence
 
 import numpy as np
 import torch
-import torch.distributed as dist
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -48,6 +47,7 @@ from mononerd.models.detection_losses import (
     sigmoid_focal_loss,
     sin_difference,
     smooth_l1,
+    world_mean,
 )
 
 __all__ = [
@@ -255,14 +255,6 @@ def _convgn(cin: int, cout: int, gn: bool) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), norm)
 
 
-def _world_mean(x: Tensor) -> Tensor:
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        x = x.detach().clone()
-        dist.all_reduce(x)
-        x = x / dist.get_world_size()
-    return x.detach()
-
-
 class AnchorHead(nn.Module):
     """LIGA-Stereo ``DetHead``: towers, output convs, losses, post-processing.
 
@@ -396,7 +388,7 @@ class AnchorHead(nn.Module):
         labels = t["labels"]
         pos = labels > 0
         num_pos = pos.sum(1).float().mean()
-        P = _world_mean(num_pos) if self.sync_normalizer else num_pos
+        P = world_mean(num_pos) if self.sync_normalizer else num_pos
         reg_norm = P.clamp(min=NORMALIZER_CLAMP)
         zero = cls_logits.sum() * 0.0
         terms = {}

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from mononerd.config import Config
+from mononerd.models.aux2d import Aux2DHead
 from mononerd.models.bev import BEVBackbone
 from mononerd.models.head import AnchorHead, kitti_lines
 from mononerd.models.imitation import FeatureImitation, inbox_mask
@@ -48,6 +49,12 @@ class MonoNeRD(nn.Module):
     gradients and is not part of this model's parameters or state dict. Both student
     features pass a 1x1 adapter and are regressed onto the teacher's inside the GT boxes
     (:class:`mononerd.models.imitation.FeatureImitation`); the term is ``imitation``.
+
+    The 2D auxiliary head (optional, on when ``model.loss.aux_2d > 0``;
+    :mod:`mononerd.models.aux2d`): ATSS 2D detection on the neck's context map, trained
+    on ``gt_boxes_2d`` (with ``gt_boxes_cam`` and ``P2`` for the projected 3D centres);
+    its loss is the term ``aux_2d`` and eval adds ``"detections_2d"``: per frame
+    ``boxes [N, 4]`` (x1, y1, x2, y2 in input-image pixels), ``scores``, ``labels``.
     """
 
     def __init__(self, cfg: Config, teacher: Optional[nn.Module] = None):
@@ -65,11 +72,18 @@ class MonoNeRD(nn.Module):
         if m.loss.imitation:
             self.imitation_bev = FeatureImitation(m.bev.channels, 2)
             self.imitation_volume = FeatureImitation(m.channels, 3)
+        self.aux_2d: Optional[Aux2DHead] = None
+        if m.loss.aux_2d:
+            self.aux_2d = Aux2DHead(m.aux_2d, len(self.class_names),
+                                    self.representation.backbone.neck.context_channels,
+                                    self.representation.stride, m.loss.focal_alpha,
+                                    m.loss.focal_gamma)
 
     def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
         rep = self.representation(batch)
         bev = self.bev(rep["volume"])
         preds = self.head(bev)
+        aux = self.aux_2d(rep["context"]) if self.aux_2d is not None else None
         if self.training:
             det_total, det_terms = self.head.loss(preds, batch["gt_boxes_lidar"],
                                                   batch["gt_classes"])
@@ -77,6 +91,8 @@ class MonoNeRD(nn.Module):
             if self._teacher and self.cfg.model.loss.imitation:
                 losses["imitation"] = self.cfg.model.loss.imitation * self._imitation(
                     batch, bev, rep["volume"])
+            if aux is not None:
+                losses["aux_2d"] = self.cfg.model.loss.aux_2d * self.aux_2d.loss(aux, batch)[0]
             terms = {k: v.detach() for k, v in losses.items()}
             terms.update({k: v for k, v in det_terms.items() if k in ("cls", "loc", "dir", "iou")})
             loss = det_total + sum(losses.values(), torch.zeros((), device=det_total.device))
@@ -86,8 +102,11 @@ class MonoNeRD(nn.Module):
             det["kitti_lines"] = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"],
                                              self.class_names, batch["P2"][b], batch["crop"][b],
                                              batch["scale"][b], batch["image_shape"][b])
-        return {"detections": dets, "depth": rep["depth"], "rgb": rep["rgb"],
-                "bev_density": rep.get("bev_density")}
+        out = {"detections": dets, "depth": rep["depth"], "rgb": rep["rgb"],
+               "bev_density": rep.get("bev_density")}
+        if aux is not None:
+            out["detections_2d"] = self.aux_2d.detect(aux, tuple(batch["image"].shape[-2:]))
+        return out
 
 
     def _imitation(self, batch: dict[str, Any], bev: torch.Tensor,
@@ -110,6 +129,8 @@ def count_parameters(model: MonoNeRD) -> dict[str, int]:
               "frustum": n(r.frustum), "f1": n(r.sdf_field), "f2": n(r.rgb_field),
               "beta": n(r.beta), "voxel_conv": n(r.voxels), "bev": n(model.bev),
               "head": n(model.head)}
+    if model.aux_2d is not None:
+        counts["aux_2d"] = n(model.aux_2d)
     counts["total"] = sum(counts.values())
     return counts
 

@@ -63,7 +63,9 @@ class Representation(nn.Module):
     ``input_shape``; ``P3`` / ``image_right_raw`` for the other view) and returns a
     dict: ``volume`` [B, C, Z / pool_z, Y, X]; ``rgb`` [B, 3, H, W] and ``depth``
     [B, H, W] (None without fields); ``losses`` {name: weighted term} in training;
-    ``bev_density`` [B, Y, X] (the voxel density summed over height) in eval.
+    ``bev_density`` [B, Y, X] (the voxel density summed over height) in eval;
+    ``context`` [B, 512, H / 4, W / 4] (the neck's context map, input of the 2D auxiliary
+    head) when ``loss.aux_2d > 0``.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -99,7 +101,11 @@ class Representation(nn.Module):
         cfg, backend = self.cfg, self.cfg.ops_backend
         image, P2 = batch["image"], batch["P2"]
         B = image.shape[0]
-        feat = self.backbone(image)                                     # [B, C, h, w]
+        out: dict[str, Any] = {"rgb": None, "depth": None, "losses": {}}
+        if cfg.loss.aux_2d:
+            feat, out["context"] = self.backbone(image, return_context=True)
+        else:
+            feat = self.backbone(image)                                 # [B, C, h, w]
         h, w = feat.shape[-2:]
         t = self.planes(B, image.device)
         fr = cfg.frustum
@@ -107,7 +113,6 @@ class Representation(nn.Module):
         frustum = self.frustum(feat, s)                                 # [B, C, D, h, w]
         image_size, depth_range = frustum_extent(h, w, self.stride, fr.near, fr.far,
                                                  fr.num_planes)
-        out: dict[str, Any] = {"rgb": None, "depth": None, "losses": {}}
         if self.sdf_field is None:
             out["volume"] = self.voxels(frustum, None, P2, image_size, depth_range, backend)
             return out
