@@ -1,20 +1,20 @@
 """pytest-benchmark: the KITTI evaluator on a val-sized synthetic set.
 
 3769 frames, about 8 ground-truth objects and 30 detections per frame (made in
-memory by :mod:`mononerd.eval.kitti_bench`); all three classes, four metrics
+memory by :mod:`mononerd.benchmarks.kitti_annos`); all three classes, four metrics
 (bbox, bev, 3d, aos), both overlap blocks, AP_R40 and AP_R11. Run with::
 
     python -m pytest bench/bench_eval_kitti.py --benchmark-enable
 
-The README row comes from ``mononerd.eval.kitti.eval_kitti_benchmark_row()``.
+The README row comes from ``mononerd.benchmarks.eval_kitti.eval_kitti_benchmark_row()``.
 """
 
 from __future__ import annotations
 
 import pytest
 
+from mononerd.benchmarks.kitti_annos import make_benchmark_annos, write_annos
 from mononerd.eval.kitti import evaluate, evaluate_dirs
-from mononerd.eval.kitti_bench import make_benchmark_annos, write_annos
 
 
 @pytest.fixture(scope="module")

@@ -42,6 +42,7 @@ __all__ = [
     "cam_to_lidar_points",
     "crop_projection",
     "iou_2d",
+    "image_boxes_and_truncation",
     "iou_2d_paired",
     "iou_3d_cam",
     "iou_3d_lidar",
@@ -271,6 +272,23 @@ def boxes_to_2d(
         with np.errstate(invalid="ignore"):
             ok = ok & (box[..., 2] > box[..., 0]) & (box[..., 3] > box[..., 1])
     return box, ok
+
+
+def image_boxes_and_truncation(
+    P: np.ndarray, boxes_cam: np.ndarray, image_shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(clipped 2D boxes [..., 4], truncation [...], valid [...])`` of camera boxes:
+    the boxes of :func:`boxes_to_2d` clipped to ``image_shape``, and the truncation
+    ``clip(1 - area(clipped) / area(unclipped), 0, 1)`` (0 where not valid); ``valid``
+    as :func:`boxes_to_2d` for both the clipped and the unclipped box."""
+    full, ok_full = boxes_to_2d(P, boxes_cam)
+    clipped, ok = boxes_to_2d(P, boxes_cam, image_shape)
+    ok = ok & ok_full
+    area_full = np.prod(full[..., 2:] - full[..., :2], axis=-1)
+    area_clip = np.prod(clipped[..., 2:] - clipped[..., :2], axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        trunc = np.clip(1.0 - area_clip / area_full, 0.0, 1.0)
+    return clipped, np.where(ok, np.nan_to_num(trunc), 0.0), ok
 
 
 # ---------------------------------------------------------------------------

@@ -280,3 +280,30 @@ def test_pairwise_and_batched_shapes():
                 assert out[k, i, j] == G.cam_overlaps_paired(a[k, i], b[k, j])[1]
     assert G.iou_bev_cam(np.zeros((0, 7)), b[0]).shape == (0, 5)
     assert G.iou_bev_lidar(G.boxes_cam_to_lidar(a[0]), G.boxes_cam_to_lidar(b[0])).shape == (4, 5)
+
+
+def test_image_boxes_and_truncation():
+    from mononerd.data.kitti_format import KITTI_IMAGE_SHAPE, KITTI_P2
+    from mononerd.geometry import boxes_to_2d, image_boxes_and_truncation
+
+    boxes = np.array([[0.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.3],     # inside the image
+                      [-7.0, 1.6, 8.0, 1.5, 1.6, 3.9, 0.0],     # cut by the left border
+                      [0.0, 1.6, -5.0, 1.5, 1.6, 3.9, 0.0]])    # behind the camera
+    clipped, trunc, ok = image_boxes_and_truncation(KITTI_P2, boxes, KITTI_IMAGE_SHAPE)
+    full, _ = boxes_to_2d(KITTI_P2, boxes)
+    assert ok.tolist() == [True, True, False]
+    assert trunc[0] == 0.0 and trunc[2] == 0.0
+    area = lambda b: (b[2] - b[0]) * (b[3] - b[1])  # noqa: E731
+    assert 0.0 < trunc[1] < 1.0
+    assert np.isclose(trunc[1], 1.0 - area(clipped[1]) / area(full[1]))
+    assert clipped[1][0] == 0.0
+
+
+def test_kitti_constants_are_defined_once():
+    from mononerd.data import kitti as D
+    from mononerd.data import kitti_format as F
+    from mononerd.eval import kitti as E
+
+    assert D.DEFAULT_CLASSES is E.DEFAULT_CLASSES is F.KITTI_CLASSES
+    assert E.MIN_HEIGHT is F.MIN_HEIGHT and E.MAX_TRUNCATION is F.MAX_TRUNCATION
+    assert E.MAX_OCCLUSION is F.MAX_OCCLUSION

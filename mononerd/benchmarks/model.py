@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from mononerd.benchmarks import Row, peak_in_subprocess, timeit
+from mononerd.data.kitti_format import KITTI_IMAGE_SHAPE, KITTI_P2
 
 CONFIGS = ("synthetic", "kitti")
 FUSED = ("mononerd::volume_render", "mononerd::frustum_sampling")
@@ -45,9 +46,11 @@ def make_batch(cfg, seed: int = 0) -> dict[str, Any]:
     """A synthetic batch of one frame at the config's input size."""
     g = torch.Generator().manual_seed(seed)
     H, W = _input_size(cfg)
-    f = 721.5377 * W / 1242
-    P2 = torch.tensor([[[f, 0, W / 2, 44.857 * W / 1242], [0, f, H * 0.55, 0.216],
-                        [0, 0, 1, 0.0027]]])
+    sx = W / KITTI_IMAGE_SHAPE[1]  # KITTI's camera scaled to the width, centred
+    f = float(KITTI_P2[0, 0]) * sx
+    P2 = torch.tensor([[[f, 0, W / 2, float(KITTI_P2[0, 3]) * sx],
+                        [0, f, H * 0.55, float(KITTI_P2[1, 3])],
+                        [0, 0, 1, float(KITTI_P2[2, 3])]]])
     n = 20000
     z = 2.0 + 40.0 * torch.rand(1, n, generator=g)
     u, v = (W - 1) * torch.rand(1, n, generator=g), (H - 1) * torch.rand(1, n, generator=g)

@@ -27,6 +27,10 @@ import torch
 from torch.utils.data import Dataset
 
 from mononerd.data.kitti_format import (
+    KITTI_CLASSES,
+    MAX_OCCLUSION,
+    MAX_TRUNCATION,
+    MIN_HEIGHT,
     Calibration,
     KittiFormatError,
     empty_anno,
@@ -52,7 +56,7 @@ __all__ = [
     "sparse_depth_map",
 ]
 
-DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
+DEFAULT_CLASSES = KITTI_CLASSES
 # label name -> training class; names not listed keep their own name
 DEFAULT_CLASS_MAP: Mapping[str, str] = {
     "Car": "Car",
@@ -145,7 +149,8 @@ def kitti_difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarr
     evaluation's height > 40/25/25 px, occlusion <= 0/1/2, truncation <= 0.15/0.3/0.5)."""
     height = bbox[:, 3] - bbox[:, 1]
     out = np.full(len(height), -1, dtype=np.int64)
-    for d, (h, o, t) in reversed(list(enumerate(zip((40, 25, 25), (0, 1, 2), (0.15, 0.3, 0.5))))):
+    limits = zip(MIN_HEIGHT, MAX_OCCLUSION, MAX_TRUNCATION)
+    for d, (h, o, t) in reversed(list(enumerate(limits))):
         out[(height > h) & (occluded <= o) & (truncated <= t)] = d
     return out
 

@@ -38,6 +38,12 @@ import numpy as np
 
 __all__ = [
     "ANNO_KEYS",
+    "KITTI_CLASSES",
+    "KITTI_IMAGE_SHAPE",
+    "KITTI_P2",
+    "MAX_OCCLUSION",
+    "MAX_TRUNCATION",
+    "MIN_HEIGHT",
     "Calibration",
     "KittiFormatError",
     "anno_from_objects",
@@ -52,6 +58,19 @@ __all__ = [
     "write_calib",
     "write_label_file",
 ]
+
+# the benchmark's three evaluated classes
+KITTI_CLASSES = ("Car", "Pedestrian", "Cyclist")
+# difficulty d (0 easy, 1 moderate, 2 hard): 2D box height > MIN_HEIGHT[d] px, occlusion
+# <= MAX_OCCLUSION[d], truncation <= MAX_TRUNCATION[d] (the official devkit's limits)
+MIN_HEIGHT = (40.0, 25.0, 25.0)
+MAX_OCCLUSION = (0, 1, 2)
+MAX_TRUNCATION = (0.15, 0.3, 0.5)
+# a typical left colour camera (P2 of training frame 000000) and its image size (H, W)
+KITTI_P2 = np.array([[721.5377, 0.0, 609.5593, 44.85728],
+                     [0.0, 721.5377, 172.854, 0.2163791],
+                     [0.0, 0.0, 1.0, 0.002745884]])
+KITTI_IMAGE_SHAPE = (375, 1242)
 
 ANNO_KEYS = (
     "name",

@@ -37,8 +37,14 @@ from typing import Optional
 
 import numpy as np
 
-from mononerd.data.kitti_format import Calibration, anno_from_objects, write_calib, write_label_file
-from mononerd.geometry import boxes_to_2d, rect_intersection_paired, ry_to_alpha
+from mononerd.data.kitti_format import (
+    KITTI_P2,
+    Calibration,
+    anno_from_objects,
+    write_calib,
+    write_label_file,
+)
+from mononerd.geometry import image_boxes_and_truncation, rect_intersection_paired, ry_to_alpha
 
 __all__ = [
     "SyntheticConfig",
@@ -52,7 +58,7 @@ __all__ = [
 
 # KITTI's calibration (drive 2011_09_26), used as the base camera / LiDAR rig
 _KITTI_SIZE = (375, 1242)
-_KITTI_F, _KITTI_CX, _KITTI_CY = 721.5377, 609.5593, 172.854
+_KITTI_F, _KITTI_CX, _KITTI_CY = KITTI_P2[0, 0], KITTI_P2[0, 2], KITTI_P2[1, 2]
 _R0_RECT = np.array(
     [
         [0.9999239, 0.00983776, -0.007445048],
@@ -619,10 +625,9 @@ def _labels(scene, cfg, calib, ids, own, size) -> tuple[dict, np.ndarray, np.nda
     fractions = np.zeros(n)
     if n == 0:
         return anno_from_objects([]), label_of, fractions
-    full, ok_full = boxes_to_2d(calib.P2, scene.boxes)
-    clipped, ok = boxes_to_2d(calib.P2, scene.boxes, size)
+    clipped, truncation, ok = image_boxes_and_truncation(calib.P2, scene.boxes, size)
     for k in range(n):
-        if visible[k] == 0 or not (ok[k] and ok_full[k]):
+        if visible[k] == 0 or not ok[k]:
             continue
         mask = np.zeros((H, W), dtype=bool)
         for reg, hit in own.get(k, []):
@@ -630,9 +635,7 @@ def _labels(scene, cfg, calib, ids, own, size) -> tuple[dict, np.ndarray, np.nda
         silhouette = max(int(mask.sum()), 1)
         frac = fractions[k] = visible[k] / silhouette
         occluded = 0 if frac >= 0.95 else (1 if frac >= 0.5 else 2)
-        area_full = np.prod(full[k, 2:] - full[k, :2])
-        area_clip = np.prod(clipped[k, 2:] - clipped[k, :2])
-        trunc = float(np.clip(1.0 - area_clip / area_full, 0.0, 1.0))
+        trunc = float(truncation[k])
         x, y, z, h, w, l, ry = scene.boxes[k]
         box2d = clipped[k]
         if box2d[3] - box2d[1] < cfg.min_label_height:

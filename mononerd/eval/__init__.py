@@ -2,5 +2,5 @@
 
 - :mod:`mononerd.eval.kitti`: the official KITTI 3D object protocol
   (``evaluate``, ``evaluate_dirs``, the ``mononerd eval-kitti`` command).
-- :mod:`mononerd.eval.kitti_bench`: val-sized synthetic labels for timing it.
+(val-sized synthetic labels for timing it: :mod:`mononerd.benchmarks.kitti_annos`)
 """

@@ -62,6 +62,10 @@ from typing import Optional, Sequence
 import numpy as np
 
 from mononerd.data.kitti_format import (
+    KITTI_CLASSES,
+    MAX_OCCLUSION,
+    MAX_TRUNCATION,
+    MIN_HEIGHT,
     KittiFormatError,
     empty_anno,
     read_label_file,
@@ -76,7 +80,6 @@ __all__ = [
     "ap_r11",
     "ap_r40",
     "configure_parser",
-    "eval_kitti_benchmark_row",
     "evaluate",
     "evaluate_dirs",
     "format_results",
@@ -85,11 +88,8 @@ __all__ = [
     "thresholds_from_scores",
 ]
 
-DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
+DEFAULT_CLASSES = KITTI_CLASSES
 DIFFICULTIES = ("easy", "moderate", "hard")
-MIN_HEIGHT = (40.0, 25.0, 25.0)
-MAX_OCCLUSION = (0, 1, 2)
-MAX_TRUNCATION = (0.15, 0.3, 0.5)
 METRICS = ("bbox", "bev", "3d")
 N_SAMPLE_PTS = 41
 # class -> (strict (bbox, bev, 3d), loose (bbox, bev, 3d))
@@ -550,45 +550,6 @@ def format_results(results: dict[str, dict]) -> str:
                 vals = [table[metric][rule][d] for d in DIFFICULTIES]
                 lines.append(f"{name} AP:" + ", ".join(f"{v:.4f}" for v in vals))
     return "\n".join(lines) + "\n"
-
-
-def eval_kitti_benchmark_row(
-    frames: int = 3769,
-    gt_per_frame: float = 8.0,
-    dets_per_frame: float = 30.0,
-    seed: int = 0,
-    with_files: bool = True,
-) -> dict:
-    """Time the evaluator on a val-sized synthetic set (all classes, metrics, blocks).
-
-    Returns ``{"name", "frames", "gt", "detections", "seconds"}`` (in-memory
-    :func:`evaluate`) plus ``"seconds_with_files"`` (:func:`evaluate_dirs` on label
-    files written to a temporary directory, parsing included) when ``with_files``.
-    """
-    import tempfile
-    import time
-
-    from mononerd.eval.kitti_bench import make_benchmark_annos, write_annos
-
-    gt_annos, dt_annos = make_benchmark_annos(frames, gt_per_frame, dets_per_frame, seed)
-    t0 = time.perf_counter()
-    evaluate(gt_annos, dt_annos)
-    seconds = time.perf_counter() - t0
-    row = {
-        "name": f"eval-kitti ({frames} frames, 3 classes x 4 metrics x 2 blocks)",
-        "frames": frames,
-        "gt": int(sum(len(a["name"]) for a in gt_annos)),
-        "detections": int(sum(len(a["name"]) for a in dt_annos)),
-        "seconds": seconds,
-    }
-    if with_files:
-        with tempfile.TemporaryDirectory() as tmp:
-            ids = write_annos(tmp, gt_annos, dt_annos)
-            t0 = time.perf_counter()
-            evaluate_dirs(Path(tmp) / "label_2", Path(tmp) / "det", Path(tmp) / "val.txt")
-            row["seconds_with_files"] = time.perf_counter() - t0
-            del ids
-    return row
 
 
 # ---------------------------------------------------------------------------

@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
+from mononerd.benchmarks.eval_kitti import eval_kitti_benchmark_row
+from mononerd.benchmarks.kitti_annos import make_benchmark_annos, write_annos
 from mononerd.data.kitti_format import KittiFormatError, anno_from_objects, write_label_file
 from mononerd.eval import kitti as K
-from mononerd.eval.kitti_bench import make_benchmark_annos, write_annos
 from mononerd.geometry import box_corners_cam, iou_2d_paired
 
 # ---------------------------------------------------------------------------
@@ -613,7 +614,7 @@ def test_command_line_end_to_end(tmp_path, capsys):
 
 
 def test_benchmark_row_small():
-    row = K.eval_kitti_benchmark_row(frames=40)
+    row = eval_kitti_benchmark_row(frames=40)
     assert row["frames"] == 40 and row["gt"] > 100 and row["detections"] > 500
     assert row["seconds"] > 0 and row["seconds_with_files"] > 0
 

@@ -1,4 +1,5 @@
-"""Synthetic KITTI-like ground truth and detections for timing and testing the evaluator.
+"""Synthetic KITTI-like ground truth and detections for timing and testing the evaluator
+(:mod:`mononerd.benchmarks.eval_kitti`, ``tests/eval``).
 
 The frames imitate the KITTI val split's statistics (about 8 objects per frame,
 mostly cars, some pedestrians / cyclists / vans / DontCare regions) seen by a
@@ -15,19 +16,11 @@ from typing import Sequence
 
 import numpy as np
 
-from mononerd.data.kitti_format import write_label_file
-from mononerd.geometry import boxes_to_2d, ry_to_alpha, wrap_angle
+from mononerd.data.kitti_format import KITTI_IMAGE_SHAPE as IMAGE_SHAPE
+from mononerd.data.kitti_format import KITTI_P2, write_label_file
+from mononerd.geometry import image_boxes_and_truncation, ry_to_alpha, wrap_angle
 
-__all__ = ["KITTI_P2", "make_benchmark_annos", "write_annos"]
-
-KITTI_P2 = np.array(
-    [
-        [721.5377, 0.0, 609.5593, 44.85728],
-        [0.0, 721.5377, 172.854, 0.2163791],
-        [0.0, 0.0, 1.0, 0.002745884],
-    ]
-)
-IMAGE_SHAPE = (375, 1242)
+__all__ = ["make_benchmark_annos", "write_annos"]
 _CLASSES = ("Car", "Pedestrian", "Cyclist", "Van", "Truck", "Misc", "Person_sitting", "DontCare")
 _CLASS_P = (0.60, 0.12, 0.05, 0.07, 0.03, 0.02, 0.02, 0.09)
 # mean (h, w, l) per class
@@ -58,16 +51,10 @@ def _objects(rng: np.random.Generator, names: np.ndarray) -> dict[str, np.ndarra
 def _finish(names: np.ndarray, obj: dict, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
     """Add 2D boxes (projected 3D boxes, clipped), truncation, occlusion, alpha."""
     boxes = np.concatenate([obj["location"], obj["dimensions"], obj["rotation_y"][:, None]], 1)
-    full, ok_full = boxes_to_2d(KITTI_P2, boxes)
-    clipped, ok = boxes_to_2d(KITTI_P2, boxes, IMAGE_SHAPE)
-    ok &= ok_full
-    area_full = np.prod(full[:, 2:] - full[:, :2], axis=1)
-    area_clip = np.prod(clipped[:, 2:] - clipped[:, :2], axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        trunc = np.clip(1.0 - area_clip / area_full, 0.0, 1.0)
+    clipped, trunc, ok = image_boxes_and_truncation(KITTI_P2, boxes, IMAGE_SHAPE)
     anno = {
         "name": names,
-        "truncated": np.round(np.nan_to_num(trunc), 2),
+        "truncated": np.round(trunc, 2),
         "occluded": rng.choice([0, 1, 2], size=names.size, p=[0.6, 0.3, 0.1]),
         "alpha": ry_to_alpha(obj["rotation_y"], obj["location"][:, 0], obj["location"][:, 2]),
         "bbox": np.nan_to_num(clipped),
