@@ -647,3 +647,32 @@ def test_some_missing_detection_files_warn_with_count_and_ids(tmp_path):
         (tmp_path / "det" / f"{fid}.txt").unlink()
     with pytest.warns(UserWarning, match=r"2 of 8 frames have no detection file.*000002, 000005"):
         K.evaluate_dirs(tmp_path / "label_2", tmp_path / "det", tmp_path / "val.txt")
+
+
+# ---------------------------------------------------------------------------
+# agreement with the official devkit (numbers it computed, committed as a fixture)
+# ---------------------------------------------------------------------------
+def test_matches_the_official_devkit_fixture():
+    """60 synthetic frames (GT with DontCare regions, Vans, truncated and occluded objects;
+    noisy detections) and the AP_R40 the official KITTI devkit computed for them
+    (``tests/eval/data/official_devkit_r40.json.gz``, see its ``what``): the strict
+    block of :func:`evaluate` gives the same numbers. The devkit writes precisions with
+    6 decimals, so the APs agree to about 1e-4 points."""
+    import gzip
+    from pathlib import Path
+
+    from mononerd.data.kitti_format import parse_label_lines
+
+    path = Path(__file__).parent / "data" / "official_devkit_r40.json.gz"
+    doc = json.loads(gzip.decompress(path.read_bytes()))
+    gt = [parse_label_lines(f["gt"], f"{f['id']} (gt)") for f in doc["frames"]]
+    dt = [parse_label_lines(f["det"], f"{f['id']} (det)", require_score=True)
+          for f in doc["frames"]]
+    res = K.evaluate(gt, dt)
+    checked = 0
+    for key, want in doc["ap_r40"].items():
+        cls, metric = key.split("/")
+        got = [res[cls][metric]["R40"][d] for d in K.DIFFICULTIES]
+        np.testing.assert_allclose(got, want, atol=2e-4, err_msg=key)
+        checked += 1
+    assert checked == 12
