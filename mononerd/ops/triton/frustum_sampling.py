@@ -188,13 +188,14 @@ def _fs_bwd_kernel(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, g_ptr, gf_p
                 inb, dd, hh, ww, wk = _corner(k, ok, d0, h0, w0, td, th, tw, D, H, W)
                 off = b.to(tl.int64) * qs0 + dd * qs2 + hh * qs3 + ww * qs4
                 tl.atomic_add(gf_ptr + off[:, None] + cc[None, :].to(tl.int64) * qs1,
-                              wk.to(dtype)[:, None] * gv, mask=inb[:, None] & cm[None, :])
+                              wk.to(dtype)[:, None] * gv, mask=inb[:, None] & cm[None, :],
+                              sem="relaxed")
     if NEED_D:
         coef = dot * (1.0 - gate * gate)
         for k in tl.static_range(8):
             inb, dd, hh, ww, wk = _corner(k, ok, d0, h0, w0, td, th, tw, D, H, W)
             off = b.to(tl.int64) * es0 + dd * es2 + hh * es3 + ww * es4
-            tl.atomic_add(gd_ptr + off, wk.to(dtype) * coef, mask=inb)
+            tl.atomic_add(gd_ptr + off, wk.to(dtype) * coef, mask=inb, sem="relaxed")
 
 
 def _params(features, origin, step, image_size, depth_range) -> torch.Tensor:
@@ -263,4 +264,4 @@ def backward(g_out, features, density, mats, points, origin, step, image_size, d
         es[0], es[2], es[3], es[4],
         POINTS=points is not None, GATED=density is not None,
         NEED_F=grad_features is not None, NEED_D=grad_density is not None,
-        BLOCK=block, BC=bc, NCB=ncb)
+        BLOCK=block, BC=bc, NCB=ncb, num_warps=8)

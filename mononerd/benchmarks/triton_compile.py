@@ -1,0 +1,262 @@
+"""Compile the Triton kernels for an H100 (sm_90) without a GPU and report what the
+compiled code costs: registers, spills, shared memory, atomics (by memory semantics),
+barriers and approximate exponentials per kernel.
+
+``python -m mononerd.benchmarks.triton_compile`` prints one line per kernel and case.
+Run it whenever a Triton kernel changes (``tests/ops/test_triton_compile.py`` checks the
+properties that matter on every run of the suite).
+
+How: each case calls the public op with ``backend="triton"`` on CPU tensors of the given
+size while the module's kernels are replaced by recorders, so the wrapper picks its GPU
+block sizes and launch arguments but nothing runs. Each recorded launch is then
+specialised as Triton's launcher would (argument dtypes, 16-byte alignment and
+divisibility) and compiled for ``GPUTarget("cuda", 90, 32)``; the bundled ``ptxas -v``
+gives registers, spills and stack, and the PTX is scanned for ``atom`` / ``red``
+instructions (with their ``.relaxed`` / ``.acq_rel`` / ... semantics), ``bar.sync`` and
+``ex2.approx``. Timings are not measured: nothing here runs on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import re
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+import torch
+
+__all__ = ["KernelReport", "Launch", "capture_launches", "compile_launch", "kitti_cases",
+           "report", "main"]
+
+
+@dataclass
+class Launch:
+    """One recorded kernel launch: the kernel (a ``triton.JITFunction``), its grid and
+    its arguments as the wrapper passed them."""
+
+    name: str
+    kernel: Any
+    grid: tuple
+    args: tuple
+    kwargs: dict
+
+
+@dataclass
+class KernelReport:
+    """What ``ptxas`` and the PTX say about one compiled kernel."""
+
+    case: str
+    kernel: str
+    num_warps: int
+    registers: int
+    spill_stores: int
+    spill_loads: int
+    stack: int
+    shared: int
+    atomics: dict[str, int] = field(default_factory=dict)  # semantics -> count in PTX
+    barriers: int = 0
+    approx_exp: int = 0
+
+    def line(self) -> str:
+        atoms = ", ".join(f"{k} {v}" for k, v in sorted(self.atomics.items())) or "none"
+        return (f"{self.case:<34} {self.kernel:<16} warps {self.num_warps:<2} "
+                f"regs {self.registers:<3} spills {self.spill_stores}/{self.spill_loads} B "
+                f"stack {self.stack} B smem {self.shared} B | atomics: {atoms} | "
+                f"bar.sync {self.barriers} | ex2.approx {self.approx_exp}")
+
+
+class _Recorder:
+    def __init__(self, name: str, kernel: Any, sink: list[Launch]):
+        self.name, self.kernel, self.sink = name, kernel, sink
+
+    def __getitem__(self, grid):
+        def launch(*args, **kwargs):
+            self.sink.append(Launch(self.name, self.kernel, tuple(grid), args, kwargs))
+        return launch
+
+
+@contextlib.contextmanager
+def capture_launches(module) -> Iterator[list[Launch]]:
+    """Within the block, every ``triton.jit`` kernel of ``module`` records its launches
+    instead of running (and the module sees GPU block sizes, not the interpreter's)."""
+    import triton
+
+    launches: list[Launch] = []
+    saved = {}
+    for name, obj in list(vars(module).items()):
+        if isinstance(obj, triton.runtime.jit.JITFunction) and name.endswith("_kernel"):
+            saved[name] = obj
+            setattr(module, name, _Recorder(name, obj, launches))
+    old_env = os.environ.get("TRITON_INTERPRET")
+    old_interp = getattr(module, "_interpret", None)
+    os.environ["TRITON_INTERPRET"] = "1"  # lets the dispatcher accept CPU tensors
+    if old_interp is not None:
+        module._interpret = lambda: False
+    try:
+        yield launches
+    finally:
+        for name, obj in saved.items():
+            setattr(module, name, obj)
+        if old_interp is not None:
+            module._interpret = old_interp
+        if old_env is None:
+            os.environ.pop("TRITON_INTERPRET", None)
+        else:
+            os.environ["TRITON_INTERPRET"] = old_env
+
+
+def _ptxas() -> str:
+    import triton
+
+    return os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+
+
+def compile_launch(launch: Launch, capability: int = 90):
+    """Compile a recorded launch for ``sm_<capability>``; returns Triton's compiled kernel
+    (``.asm["ptx"]``, ``.metadata``)."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource, make_backend
+    from triton.runtime.jit import create_function_from_signature
+
+    k = launch.kernel
+    target = GPUTarget("cuda", capability, 32)
+    backend = make_backend(target)
+    binder = create_function_from_signature(k.signature, k.params, backend)
+    kwargs = dict(launch.kwargs)
+    kwargs.setdefault("debug", False)
+    bound, specialization, options = binder(*launch.args, **kwargs)
+    options, signature, constexprs, attrs = k._pack_args(backend, kwargs, bound,
+                                                         specialization, options)
+    src = ASTSource(k, signature, constexprs, attrs)
+    return triton.compile(src, target=target, options=options.__dict__)
+
+
+_INFO = re.compile(r"Used (\d+) registers")
+_SPILL = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
+_ATOM = re.compile(r"\b(?:atom|red)\.global(?:\.gpu|\.sys|\.cta)?\.?(relaxed|acq_rel|acquire|"
+                   r"release|sc)?\.")
+
+
+def report(case: str, launch: Launch, capability: int = 90) -> KernelReport:
+    """Compile ``launch`` and read its costs (see the module docstring)."""
+    compiled = compile_launch(launch, capability)
+    ptx = compiled.asm["ptx"]
+    arch = f"sm_{capability}a" if capability == 90 else f"sm_{capability}"
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "k.ptx")
+        with open(path, "w") as f:
+            f.write(ptx)
+        out = subprocess.run([_ptxas(), "-v", f"--gpu-name={arch}", path, "-o",
+                              os.path.join(tmp, "k.cubin")], capture_output=True, text=True,
+                             check=True)
+    info = out.stderr + out.stdout
+    regs = int(_INFO.search(info).group(1))
+    stack, spill_st, spill_ld = (int(x) for x in _SPILL.search(info).groups())
+    atomics: dict[str, int] = {}
+    for line in ptx.splitlines():
+        line = line.strip()
+        if not (line.startswith("atom.") or line.startswith("red.") or " atom." in line
+                or " red." in line):
+            continue
+        m = _ATOM.search(line)
+        if m:
+            sem = m.group(1) or "default (relaxed)"
+            atomics[sem] = atomics.get(sem, 0) + 1
+    return KernelReport(case=case, kernel=launch.name.strip("_"),
+                        num_warps=compiled.metadata.num_warps, registers=regs,
+                        spill_stores=spill_st, spill_loads=spill_ld, stack=stack,
+                        shared=compiled.metadata.shared, atomics=atomics,
+                        barriers=len(re.findall(r"\bbar\.sync\b|\bbarrier\.sync\b", ptx)),
+                        approx_exp=len(re.findall(r"\bex2\.approx", ptx)))
+
+
+# --------------------------------------------------------------------------- the cases
+
+
+def _frustum_case(dtype, channels_last: bool, shape=(1, 32, 72, 80, 312),
+                  grid_shape=(20, 304, 288)) -> Callable[[], None]:
+    def run():
+        from mononerd.ops import VoxelGrid, frustum_to_voxel
+
+        B, C, D, H, W = shape
+        nz, ny, nx = grid_shape
+        features = torch.empty(shape, dtype=dtype)
+        if channels_last:
+            features = features.to(memory_format=torch.channels_last_3d)
+        features.requires_grad_()
+        density = torch.zeros((B, 1, D, H, W), dtype=dtype, requires_grad=True)
+        grid = VoxelGrid(x=(2.0, 2.0 + 0.2 * nx), y=(-0.1 * ny, 0.1 * ny),
+                         z=(-3.0, -3.0 + 0.2 * nz), voxel_size=0.2)
+        proj = torch.tensor([[[180.0, 0.0, 156.0, 11.2], [0.0, 180.0, 40.0, 0.05],
+                              [0.0, 0.0, 1.0, 0.003]]], dtype=dtype).expand(B, 3, 4)
+        out = frustum_to_voxel(features, proj, (4.0 * H, 4.0 * W), (2.0, 59.6), grid,
+                               density=density, backend="triton")
+        out.backward(torch.ones_like(out))
+    return run
+
+
+def _render_case(dtype, shape=(1, 3, 72, 80, 312)) -> Callable[[], None]:
+    def run():
+        from mononerd.ops import volume_render
+
+        B, K, D, H, W = shape
+        values = torch.empty(shape, dtype=dtype, requires_grad=True)
+        sdf = torch.zeros((B, D, H, W), dtype=dtype, requires_grad=True)
+        t = torch.linspace(2.0, 59.6, D + 1, dtype=dtype).expand(B, D + 1).contiguous()
+        ray_norm = torch.ones((B, H, W), dtype=dtype)
+        beta = torch.tensor(0.01, dtype=dtype, requires_grad=True)
+        out = volume_render(values, t, ray_norm, sdf=sdf, beta=beta, backend="triton")
+        (out.values.sum() + out.depth.sum()).backward()
+    return run
+
+
+def kitti_cases() -> list[tuple[str, Any, Callable[[], None]]]:
+    """``(case name, Triton module, call)`` at the KITTI sizes."""
+    from mononerd.ops.triton import frustum_sampling as tf
+    from mononerd.ops.triton import volume_render as tv
+
+    return [
+        ("frustum_to_voxel f32 NCDHW", tf, _frustum_case(torch.float32, False)),
+        ("frustum_to_voxel f32 channels-last", tf, _frustum_case(torch.float32, True)),
+        ("frustum_to_voxel f64 NCDHW", tf, _frustum_case(torch.float64, False)),
+        ("volume_render f32 K=3 sdf", tv, _render_case(torch.float32)),
+        ("volume_render f64 K=3 sdf", tv, _render_case(torch.float64)),
+    ]
+
+
+def collect(cases=None) -> list[KernelReport]:
+    """Reports of every kernel launched by each case (forward and backward)."""
+    out = []
+    for name, module, call in (cases if cases is not None else kitti_cases()):
+        with capture_launches(module) as launches:
+            call()
+        for launch in launches:
+            out.append(report(name, launch))
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="one JSON list instead of lines")
+    args = parser.parse_args(argv)
+    if os.environ.get("TRITON_INTERPRET") == "1":
+        parser.error("unset TRITON_INTERPRET: the report compiles the kernels, the "
+                     "interpreter does not")
+    reports = collect()
+    if args.json:
+        print(json.dumps([dataclasses.asdict(r) for r in reports]))
+    else:
+        for r in reports:
+            print(r.line(), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
