@@ -4,7 +4,8 @@ The engine takes any ``nn.Module`` built as ``factory(cfg)`` that follows the
 detector's contract: ``model(batch)`` on a :func:`mononerd.data.collate_kitti`
 batch returns ``{"loss", "losses": {name: 0-dim}}`` in training mode and
 ``{"detections": [...], "depth", "rgb", "bev_density"}`` in eval mode.
-On the command line ``--model MODULE:NAME`` names another factory.
+On the command line ``--model MODULE:NAME`` names another factory, and ``mononerd train
+--teacher MODULE:NAME`` the factory of a LiDAR teacher for feature imitation.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import torch
 
 from mononerd.config import Config
 
-__all__ = ["ModelFactory", "build_model", "resolve_model_factory", "seed_everything"]
+__all__ = ["ModelFactory", "build_model", "build_teacher", "resolve_model_factory",
+           "seed_everything"]
 
 ModelFactory = Callable[[Config], torch.nn.Module]
 DEFAULT_MODEL = "mononerd.models:MonoNeRD"
@@ -46,9 +48,23 @@ def seed_everything(seed: int) -> None:
 
 
 def build_model(
-    cfg: Config, factory: Union[str, ModelFactory, None] = None, seed: Optional[int] = None
+    cfg: Config, factory: Union[str, ModelFactory, None] = None, seed: Optional[int] = None,
+    teacher: Optional[torch.nn.Module] = None,
 ) -> torch.nn.Module:
-    """``factory(cfg)`` after seeding every RNG with ``seed`` (default
-    ``cfg.train.seed``), so the initial weights are a function of the seed."""
+    """``factory(cfg)`` (``factory(cfg, teacher=teacher)`` with a teacher) after seeding
+    every RNG with ``seed`` (default ``cfg.train.seed``), so the initial weights are a
+    function of the seed."""
     seed_everything(cfg.train.seed if seed is None else seed)
-    return resolve_model_factory(factory)(cfg)
+    build = resolve_model_factory(factory)
+    return build(cfg) if teacher is None else build(cfg, teacher=teacher)
+
+
+def build_teacher(cfg: Config, factory: Union[str, ModelFactory], device=None) -> torch.nn.Module:
+    """The LiDAR teacher of feature imitation: ``factory(cfg)`` (``"module:name"`` or a
+    callable; it loads its own weights) on ``device``, in eval mode, without gradients.
+    See :class:`mononerd.models.MonoNeRD` for what ``teacher(batch)`` must return."""
+    teacher = resolve_model_factory(factory)(cfg)
+    if not isinstance(teacher, torch.nn.Module):
+        raise TypeError(f"the teacher factory {factory!r} returned {type(teacher).__name__}, "
+                        f"not a torch.nn.Module")
+    return teacher.to(device).eval().requires_grad_(False)

@@ -161,6 +161,7 @@ def train(
     overwrite: bool = False,
     deterministic: bool = True,
     tensorboard: bool = True,
+    teacher_factory=None,
 ) -> dict:
     """Train ``cfg`` into ``run_dir`` (default ``runs/<cfg.name>``); see the module docs.
 
@@ -170,7 +171,9 @@ def train(
     "epoch", "steps_per_epoch", "total_steps", "seconds" (wall time of the
     training loop and checkpoints, without evaluation), "eval" (the last
     :func:`evaluate_model` result or None), "checkpoint", "interrupted"}``.
-    Ctrl-C saves ``last.pt`` and re-raises.
+    Ctrl-C saves ``last.pt`` and re-raises. ``teacher_factory``: ``cfg -> nn.Module``
+    (or ``"module:name"``), the LiDAR teacher of feature imitation
+    (``model.loss.imitation > 0``; :func:`mononerd.engine.model.build_teacher`).
     """
     from tqdm import tqdm
 
@@ -193,7 +196,7 @@ def train(
     )
     from mononerd.engine.distributed import init_distributed
     from mononerd.engine.evaluate import evaluate_model
-    from mononerd.engine.model import build_model, seed_everything
+    from mononerd.engine.model import build_model, build_teacher, seed_everything
     from mononerd.engine.schedule import LRSchedule
     from mononerd.eval.kitti import format_results
 
@@ -229,7 +232,14 @@ def train(
         total = tc.epochs * spe
         stop = total if max_steps is None else min(total, max_steps)
 
-        model = build_model(cfg, model_factory, tc.seed).to(dev)
+        teacher = None
+        if cfg.model.loss.imitation:
+            if teacher_factory is None:
+                raise ValueError("model.loss.imitation > 0 needs a LiDAR teacher: pass "
+                                 "--teacher MODULE:NAME (a factory cfg -> nn.Module)")
+            seed_everything(tc.seed)
+            teacher = build_teacher(cfg, teacher_factory, dev)
+        model = build_model(cfg, model_factory, tc.seed, teacher=teacher).to(dev)
         params = [p for p in model.parameters() if p.requires_grad]
         optimizer = torch.optim.AdamW(params, lr=tc.lr, betas=tuple(tc.betas),
                                       weight_decay=tc.weight_decay)  # fmt: skip
@@ -416,6 +426,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-eval", action="store_true", help="no evaluation on val")
     parser.add_argument("--model", default=None, metavar="MODULE:NAME",
                         help="model factory (default: mononerd.models:MonoNeRD)")
+    parser.add_argument("--teacher", default=None, metavar="MODULE:NAME",
+                        help="LiDAR teacher factory (cfg -> nn.Module with its weights "
+                             "loaded) for feature imitation (model.loss.imitation > 0)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")  # fmt: skip
 
 
@@ -439,10 +452,11 @@ def run_cli(args: argparse.Namespace) -> int:
         res = train(cfg, args.out, resume=args.resume, max_steps=args.max_steps,
                     device=args.device, workers=args.workers, model_factory=args.model,
                     progress=not args.quiet, evaluate=not args.no_eval,
-                    overwrite=args.overwrite)  # fmt: skip
+                    overwrite=args.overwrite, teacher_factory=args.teacher)  # fmt: skip
     except KeyboardInterrupt:
         return 130
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
+    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError,
+            TypeError) as exc:
         print(f"mononerd train: error: {exc}", file=sys.stderr)
         return 1
     print(f"trained to step {res['step']} ({res['seconds']:.1f} s of training); "

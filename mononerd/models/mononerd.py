@@ -49,6 +49,8 @@ class MonoNeRD(nn.Module):
     gradients and is not part of this model's parameters or state dict. Both student
     features pass a 1x1 adapter and are regressed onto the teacher's inside the GT boxes
     (:class:`mononerd.models.imitation.FeatureImitation`); the term is ``imitation``.
+    Without a teacher the adapters are still built (so such a checkpoint loads for eval
+    and inference, which do not use them); training then raises.
 
     The 2D auxiliary head (optional, on when ``model.loss.aux_2d > 0``;
     :mod:`mononerd.models.aux2d`): ATSS 2D detection on the neck's context map, trained
@@ -66,8 +68,6 @@ class MonoNeRD(nn.Module):
         self.bev = BEVBackbone(m.channels * (nz // m.voxel.pool_z), m.bev.channels, m.bev.gn)
         self.head = AnchorHead(m.head, m.loss, m.voxel, m.bev.channels, (ny, nx))
         self.class_names = tuple(cfg.data.classes)
-        if m.loss.imitation and teacher is None:
-            raise ValueError("MonoNeRD: model.loss.imitation > 0 needs a teacher module")
         self._teacher = [teacher.eval().requires_grad_(False)] if teacher is not None else []
         if m.loss.imitation:
             self.imitation_bev = FeatureImitation(m.bev.channels, 2)
@@ -88,7 +88,11 @@ class MonoNeRD(nn.Module):
             det_total, det_terms = self.head.loss(preds, batch["gt_boxes_lidar"],
                                                   batch["gt_classes"])
             losses = dict(rep["losses"])
-            if self._teacher and self.cfg.model.loss.imitation:
+            if self.cfg.model.loss.imitation:
+                if not self._teacher:
+                    raise ValueError("MonoNeRD: training with model.loss.imitation > 0 needs "
+                                     "a teacher module (MonoNeRD(cfg, teacher=...), or "
+                                     "mononerd train --teacher MODULE:NAME)")
                 losses["imitation"] = self.cfg.model.loss.imitation * self._imitation(
                     batch, bev, rep["volume"])
             if aux is not None:

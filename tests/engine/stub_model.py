@@ -85,3 +85,28 @@ class StubModel(nn.Module):
             })
         bev = F.adaptive_avg_pool2d(f[:, :1].abs(), self.bev)[:, 0]
         return {"detections": dets, "depth": depth, "rgb": rgb, "bev_density": bev}
+
+
+class StandInTeacher(nn.Module):
+    """A LiDAR-teacher stand-in for feature imitation: fixed random features of the
+    student's BEV and volume shapes (see :class:`mononerd.models.MonoNeRD`)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        from mononerd.models.representation import voxel_grid
+
+        m = cfg.model
+        nz, ny, nx = voxel_grid(m).shape
+        g = torch.Generator().manual_seed(0)
+        self.register_buffer("bev", torch.randn(1, m.bev.channels, ny, nx, generator=g))
+        self.register_buffer("volume", torch.randn(1, m.channels, nz // m.voxel.pool_z, ny, nx,
+                                                   generator=g))
+
+    def forward(self, batch):
+        B = batch["image"].shape[0]
+        return {"bev": self.bev.expand(B, *self.bev.shape[1:]),
+                "volume": self.volume.expand(B, *self.volume.shape[1:])}
+
+
+def stand_in_teacher(cfg):
+    return StandInTeacher(cfg)

@@ -56,3 +56,34 @@ def test_real_demo_quick_end_to_end(tmp_path):
     assert set(metrics["trained"]["Car@loose"]["bev"]["R40"]) == {"easy", "moderate", "hard"}
     assert all(v > 0 for v in metrics["depth_mae"].values())
     assert (out / "index.html").is_file() and (out / "loss.png").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(MonoNeRD is None, reason="mononerd.models.MonoNeRD cannot be imported")
+def test_train_with_a_teacher_from_the_command_line(synth_root, tmp_path, capsys):
+    """``mononerd train --teacher MODULE:NAME`` trains with feature imitation; without
+    the flag it is a clear error; the checkpoint (no teacher inside) evaluates without
+    one."""
+    import yaml
+
+    from mononerd.cli import main
+    from mononerd.config import config_to_dict, load_config
+    from mononerd.engine.checkpoint import load_checkpoint
+    from mononerd.engine.evaluate import evaluate_checkpoint
+
+    cfg = load_config("synthetic", **SHRINK, **{"data.root": str(synth_root),
+                                                "data.synthetic": dict(SYNTH),
+                                                "model.loss.imitation": 1.0})  # fmt: skip
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(config_to_dict(cfg)))
+    run = tmp_path / "run"
+    args = ["train", str(path), "--out", str(run), "--max-steps", "1", "--no-eval", "--quiet",
+            "--device", "cpu"]
+    assert main(args) == 1
+    assert "needs a LiDAR teacher" in capsys.readouterr().err
+    assert main(args + ["--teacher", "stub_model:stand_in_teacher"]) == 0
+    state = load_checkpoint(run / "last.pt", map_location="cpu")
+    assert not any("teacher" in k for k in state["model"])
+    assert any(k.startswith("imitation_bev") for k in state["model"])
+    res = evaluate_checkpoint(run / "last.pt", device="cpu", progress=False)
+    assert res["kitti"] is not None

@@ -122,8 +122,9 @@ def test_feature_imitation_of_a_teacher(tiny_data):
     import pytest
 
     cfg = tiny_config(**{"model.loss.imitation": 1.0})
+    lone = MonoNeRD(cfg).train()  # builds (a checkpoint loads for eval), cannot train
     with pytest.raises(ValueError, match="needs a teacher"):
-        MonoNeRD(cfg)
+        lone(make_batch(cfg, tiny_data))
     nz, ny, nx = 4 // 4, 24, 30  # the tiny grid: 4 heights pooled by 4, 24 x 30 cells
     teacher = _StandInTeacher((1, 32, ny, nx), (1, 8, nz, ny, nx))
     torch.manual_seed(0)
