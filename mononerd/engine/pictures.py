@@ -89,8 +89,10 @@ def save_frame_pictures(
     index: int = 0,
     dpi: int = 110,
 ) -> dict[str, str]:
-    """Write the five pictures of batch item ``index`` (``sample`` = the batch given to
-    the model, ``output`` = its eval-mode output); returns ``{kind: path}``."""
+    """Write the pictures of batch item ``index`` (``sample`` = the batch given to the
+    model, ``output`` = its eval-mode output): ``boxes``, ``bev``, ``depth``, ``rgb``,
+    ``density``, and ``boxes_2d`` when the 2D auxiliary head is on; returns
+    ``{kind: path}``."""
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -134,6 +136,30 @@ def save_frame_pictures(
     ax.set_axis_off()
     ax.set_title(f"{frame_id}: {len(names)} detections (solid), ground truth dashed")
     save(fig, "boxes")
+
+    # 2D detections of the auxiliary head (when it is on)
+    if output.get("detections_2d") is not None:
+        d2 = output["detections_2d"][index]
+        fig, ax = plt.subplots(figsize=wide)
+        ax.imshow(image)
+        if "gt_boxes_2d" in sample and "num_gt" in sample:
+            n = int(sample["num_gt"][index])
+            for x1, y1, x2, y2 in _np(sample["gt_boxes_2d"][index])[:n]:
+                ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False,
+                                           ls="--", lw=1.0, ec="white"))
+        for (x1, y1, x2, y2), score, label in zip(_np(d2["boxes"]).reshape(-1, 4),
+                                                  _np(d2["scores"]).reshape(-1),
+                                                  _np(d2["labels"]).reshape(-1)):
+            name = classes[int(label)] if 0 <= int(label) < len(classes) else "?"
+            ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, lw=1.2,
+                                       ec=_colour(name)))
+            ax.text(x1, y1, f"{score:.2f}", color=_colour(name), fontsize=6, va="bottom")
+        ax.set_xlim(0, in_w - 1)
+        ax.set_ylim(in_h - 1, 0)
+        ax.set_axis_off()
+        ax.set_title(f"{frame_id}: 2D auxiliary head, {len(_np(d2['scores']).reshape(-1))} "
+                     f"detections (solid), ground truth dashed")
+        save(fig, "boxes_2d")
 
     # BEV: boxes over the density
     v = cfg.model.voxel

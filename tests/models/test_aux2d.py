@@ -270,7 +270,7 @@ def test_learns_boxes_on_fixed_features():
 
 
 @pytest.mark.parametrize("use_3d_center", [True, False])
-def test_detector_with_the_aux_head(tiny_data, use_3d_center):
+def test_detector_with_the_aux_head(tiny_data, use_3d_center, tmp_path):
     over = {"model.loss.aux_2d": 1.0, "model.aux_2d.branch": [32, 32],
             "model.aux_2d.fpn_channels": 32, "model.aux_2d.feat_channels": 32,
             "model.aux_2d.stacked_convs": 1, "model.aux_2d.num_levels": 3,
@@ -296,3 +296,10 @@ def test_detector_with_the_aux_head(tiny_data, use_3d_center):
         n = det["scores"].shape[0]
         assert det["boxes"].shape == (n, 4) and det["labels"].shape == (n,)
         assert (det["boxes"][:, 0] >= 0).all() and (det["boxes"][:, 2] <= 192).all()
+    if use_3d_center:
+        from mononerd.engine.pictures import save_frame_pictures
+
+        ev["detections_2d"][0] = {"boxes": torch.tensor([[10.0, 5.0, 60.0, 40.0]]),
+                                  "scores": torch.tensor([0.9]), "labels": torch.tensor([0])}
+        pics = save_frame_pictures(tmp_path, "000000", batch, ev, cfg)
+        assert {"boxes", "boxes_2d", "bev"} <= set(pics)
