@@ -267,11 +267,14 @@ class LossConfig:
 class ModelConfig:
     """The detector. ``channels``: the frustum / voxel feature width (32).
     ``ops_backend``: backend of every fused op (auto | torch | cpp | triton).
-    ``channels_last``: run the voxel sampling on channels-last-3d features."""
+    ``channels_last``: run the voxel sampling on channels-last-3d features.
+    ``recompute``: parts whose activations are recomputed in the backward instead of
+    kept (less memory, one more forward of them): any of ``"backbone"``."""
 
     channels: int = 32
     ops_backend: str = "auto"
     channels_last: bool = False
+    recompute: tuple[str, ...] = ()
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     frustum: FrustumConfig = field(default_factory=FrustumConfig)
     fields: FieldsConfig = field(default_factory=FieldsConfig)
@@ -326,6 +329,7 @@ class Config:
 
 # --------------------------------------------------------------------------- loading
 
+RECOMPUTABLE = ("backbone",)  # model.recompute entries
 _CHOICES = {
     ("model", "ops_backend"): ("auto", "torch", "cpp", "triton"),
     ("model", "frustum", "lifting"): ("qkv", "cat"),
@@ -482,6 +486,10 @@ def _validate(cfg: Config, file: str) -> None:
                          f"rendering losses model.loss.rgb/depth/sdf must be 0")
     if m.render.other_view and not cfg.data.load_right:
         raise ValueError(f"{file}: model.render.other_view needs data.load_right: true")
+    bad = sorted(set(m.recompute) - set(RECOMPUTABLE))
+    if bad:
+        raise ValueError(f"{file}: model.recompute may list {', '.join(RECOMPUTABLE)}, "
+                         f"got {', '.join(map(repr, bad))}")
     if cfg.train.batch_size < 1:
         raise ValueError(f"{file}: train.batch_size must be >= 1")
 

@@ -16,7 +16,7 @@ representation step (NCDHW vs channels-last-3d frustum features).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 
@@ -27,10 +27,11 @@ CONFIGS = ("synthetic", "kitti")
 FUSED = ("mononerd::volume_render", "mononerd::frustum_sampling")
 
 
-def _config(name: str, backend: str, quick: bool):
+def _config(name: str, backend: str, quick: bool, recompute: Sequence[str] = ()):
     from mononerd.config import load_config
 
-    over: dict[str, Any] = {"model.ops_backend": backend, "model.frustum.jitter": False}
+    over: dict[str, Any] = {"model.ops_backend": backend, "model.frustum.jitter": False,
+                            "model.recompute": list(recompute)}
     if quick:
         over.update({"model.frustum.num_planes": 8, "model.voxel.voxel_size": 1.0})
     return load_config(name, **over)
@@ -68,18 +69,19 @@ def make_batch(cfg, seed: int = 0) -> dict[str, Any]:
             "gt_classes": torch.ones(1, 2, dtype=torch.int64)}
 
 
-def _model(name: str, backend: str, quick: bool, seed: int = 0):
+def _model(name: str, backend: str, quick: bool, seed: int = 0,
+           recompute: Sequence[str] = ()):
     from mononerd.models import MonoNeRD
 
     torch.manual_seed(seed)
-    cfg = _config(name, backend, quick)
+    cfg = _config(name, backend, quick, recompute)
     return MonoNeRD(cfg).train(), make_batch(cfg)
 
 
-def representation_call(name: str, backend: str, quick: bool):
+def representation_call(name: str, backend: str, quick: bool, recompute: Sequence[str] = ()):
     """Zero-argument callable: the representation's forward + backward (rendering losses
-    + a random upstream gradient on the voxel volume)."""
-    model, batch = _model(name, backend, quick)
+    + a random upstream gradient on the voxel volume); ``recompute``: ``model.recompute``."""
+    model, batch = _model(name, backend, quick, recompute=recompute)
     rep = model.representation
 
     def call():
@@ -225,6 +227,22 @@ def rows(quick: bool = False) -> list[Row]:
                    "voxel-sampling layout", {"NCDHW": 1e3 * secs["ncdhw"],
                                              "channels-last-3d": 1e3 * secs["channels_last_3d"]},
                    "ms", "model.channels_last; the whole step, not the op alone"))
+    case = "kitti config, B=1, auto" + (" (quick sizes)" if quick else "")
+    variants = {"none": (), "backbone": ("backbone",)}
+    secs = {k: timeit(representation_call("kitti", "auto", quick, v), repeat=1, warmup=0)
+            for k, v in variants.items()}
+    extra = 100 * (secs["backbone"] / secs["none"] - 1)
+    out.append(Row("representation fwd+bwd", case, "model.recompute: time",
+                   {k: 1e3 * v for k, v in secs.items()}, "ms",
+                   f"recomputing the backbone costs {extra:.0f}%"))
+    mem = {k: peak_in_subprocess("mononerd.benchmarks.model:representation_call", "kitti",
+                                 "auto", quick, list(v), threads=threads)
+           for k, v in variants.items()}
+    if None not in mem.values():
+        out.append(Row("representation fwd+bwd", case, "model.recompute: peak extra memory",
+                       {k: v / 1e6 for k, v in mem.items()}, "MB",
+                       f"{100 * (1 - mem['backbone'] / mem['none']):.0f}% less with the "
+                       f"backbone recomputed"))
     for name in CONFIGS:
         case = f"{name} config, B=1" + (" (quick sizes)" if quick else "")
         for what, factory in (("representation fwd+bwd", representation_call),

@@ -32,6 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mononerd.models.recompute import recomputed
+
 __all__ = ["BasicBlock", "ResNet", "Neck", "ImageBackbone", "load_torchvision_resnet"]
 
 
@@ -84,12 +86,14 @@ class ResNet(nn.Module):
             self.stages.append(f"layer{i + 1}")
             cin = w
         self.widths = tuple(widths)
+        self.recompute = False  # model.recompute "backbone": each block recomputed
 
     def forward(self, x: Tensor) -> list[Tensor]:
         x = F.relu(self.bn1(self.conv1(x)))
         outs = []
         for name in self.stages:
-            x = getattr(self, name)(x)
+            for block in getattr(self, name):
+                x = recomputed(block, x) if self.recompute else block(x)
             outs.append(x)
         return outs
 
@@ -169,17 +173,21 @@ class Neck(nn.Module):
 
 class ImageBackbone(nn.Module):
     """ResNet + Neck: normalised image [B, 3, H, W] (H, W multiples of 4) ->
-    F_2D [B, out_channels, H/4, W/4]; feature pixel (i, j) is image pixel (4i, 4j)."""
+    F_2D [B, out_channels, H/4, W/4]; feature pixel (i, j) is image pixel (4i, 4j).
+    ``recompute``: keep only the inputs of each ResNet block and of the neck in the
+    forward and recompute the rest in the backward (:mod:`mononerd.models.recompute`)."""
 
     def __init__(self, stem: int = 64, widths: Sequence[int] = (64, 128, 128, 128),
                  blocks: Sequence[int] = (3, 4, 6, 3), strides: Sequence[int] = (1, 2, 1, 1),
                  dilations: Sequence[int] = (1, 1, 2, 4), spp_channels: int = 32,
                  spp_pools: Sequence[Sequence[int]] = ((64, 64), (32, 32), (16, 16), (8, 8)),
-                 upconv: Sequence[int] = (64, 32), out_channels: int = 32, gn_groups: int = 32):
+                 upconv: Sequence[int] = (64, 32), out_channels: int = 32, gn_groups: int = 32,
+                 recompute: bool = False):
         super().__init__()
         if len(widths) < 4:
             raise ValueError("ImageBackbone: the neck needs four stages")
         self.resnet = ResNet(stem, widths, blocks, strides, dilations)
+        self.resnet.recompute = recompute
         self.neck = Neck((3, widths[0], *widths[-3:]), spp_channels, spp_pools, upconv,
                          out_channels, gn_groups)
         self.stride = 4
@@ -195,7 +203,10 @@ class ImageBackbone(nn.Module):
                              f"{self.stride}, got {H} x {W}")
         stages = self.resnet(image)
         context = self.neck.context(stages)
-        feat = self.neck(image, stages, context)
+        if self.resnet.recompute:
+            feat = recomputed(self.neck, image, stages, context)
+        else:
+            feat = self.neck(image, stages, context)
         return (feat, context) if return_context else feat
 
 

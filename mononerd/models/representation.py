@@ -73,7 +73,8 @@ class Representation(nn.Module):
         self.cfg = cfg
         b, C = cfg.backbone, cfg.channels
         self.backbone = ImageBackbone(b.stem, b.widths, b.blocks, b.strides, b.dilations,
-                                      b.spp_channels, b.spp_pools, b.upconv, C, b.gn_groups)
+                                      b.spp_channels, b.spp_pools, b.upconv, C, b.gn_groups,
+                                      recompute="backbone" in cfg.recompute)
         self.frustum = PositionAwareFrustum(C, cfg.frustum.lifting)
         f = cfg.fields
         self.sdf_field = SDFField(C, f.hidden_convs, f.softplus_beta) if f.enabled else None
