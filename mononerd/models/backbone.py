@@ -86,14 +86,14 @@ class ResNet(nn.Module):
             self.stages.append(f"layer{i + 1}")
             cin = w
         self.widths = tuple(widths)
-        self.recompute = False  # model.recompute "backbone": each block recomputed
+        self.recompute = False  # model.recompute "backbone": each stage recomputed
 
     def forward(self, x: Tensor) -> list[Tensor]:
         x = F.relu(self.bn1(self.conv1(x)))
         outs = []
         for name in self.stages:
-            for block in getattr(self, name):
-                x = recomputed(block, x) if self.recompute else block(x)
+            stage = getattr(self, name)
+            x = recomputed(stage, x) if self.recompute else stage(x)
             outs.append(x)
         return outs
 
@@ -174,8 +174,9 @@ class Neck(nn.Module):
 class ImageBackbone(nn.Module):
     """ResNet + Neck: normalised image [B, 3, H, W] (H, W multiples of 4) ->
     F_2D [B, out_channels, H/4, W/4]; feature pixel (i, j) is image pixel (4i, 4j).
-    ``recompute``: keep only the inputs of each ResNet block and of the neck in the
-    forward and recompute the rest in the backward (:mod:`mononerd.models.recompute`)."""
+    ``recompute``: keep only the inputs of each ResNet stage and of the neck in the
+    forward and recompute the rest in the backward (:mod:`mononerd.models.recompute`;
+    per stage rather than per block: the blocks' inputs would stay alive to the peak)."""
 
     def __init__(self, stem: int = 64, widths: Sequence[int] = (64, 128, 128, 128),
                  blocks: Sequence[int] = (3, 4, 6, 3), strides: Sequence[int] = (1, 2, 1, 1),
