@@ -27,12 +27,14 @@
 //   (gate = 1 without density).
 // Backward, upstream gradient G:
 //   dF[b, c, corner_k]   += w_k * (G_c * gate)
-//   dden[b, 0, corner_k] += w_k * (sum_c G_c s_c) * (1 - gate^2)
-// where sum_c G_c s_c = (sum_c G_c out_c) / gate is read from the saved output
-// (s_c is re-gathered from F only where |gate| < kGateFloor).
+//   dden[b, 0, corner_k] += w_k * (sum_c G_c s_c) * sech^2(x),  x = the density sample
+// where sum_c G_c s_c is re-gathered from F (the forward output is not read, so it
+// may be modified in place before the backward) and sech^2(x) = 4 e / (1 + e)^2,
+// e = exp(-2|x|) (not 1 - gate^2, which cancels where the gate saturates).
 //
 // Layouts: every array is a strided NumPy view (element strides); any strides
-// work. Channels-last-3d features (unit channel stride) are the fast path: each
+// work (the upstream gradient G included: stride 0 where it is broadcast, e.g. the
+// gradient of out.sum()). Channels-last-3d features (unit channel stride) are the fast path: each
 // corner is C contiguous values, so the gather, the gated store and the backward
 // scatter are vector loops over C. With channel-strided (default NCDHW)
 // features the forward copies each tile's bounding box of the frustum into a
@@ -42,8 +44,10 @@
 // channel-strided arrays channel by channel (below). No loop touches C pages
 // per item.
 //
-// Parallelism. Forward: one task per tile of items (16 x 16 x 8 voxels, or 1024
-// points), dynamic schedule; each output element is written once. Backward (a
+// Parallelism (parallel_for_dynamic, common/parallel.h: FTZ/DAZ, an exception in a
+// task is rethrown on the calling thread). Forward: one task per tile of items
+// (16 x 16 x 8 voxels, or 1024 points), dynamic schedule; each output element is
+// written once. Backward (a
 // scatter): the D axis of the gradients is cut into fixed slabs of kSlab
 // planes, one task each (dynamic schedule). A task zeroes its slab, then walks,
 // in the global item order, the items that have a corner in it (grid rows: the
@@ -57,9 +61,12 @@
 // channel's pass touches only the few lines of that channel's planes around the
 // tile's corners; the terms of consecutive items with the same corners are
 // summed before they are added (a fixed grouping: still the same bits for any
-// thread count), and the density gradient's sum_c G_c out_c accumulates in the
-// same pass (G_c and out_c read as the tile's row segments). Both scatter
-// straight into the gradients: the backward's temporaries are the tile's lists.
+// thread count), and the density gradient's sum_c G_c s_c accumulates in the same
+// pass (per group of items with the same corners, the 8 values F_c[corner] are
+// loaded once per channel; per item, sum_c G_c F_c[corner k] for each corner).
+// Channels-last: a vector reduction over C per corner, next to the scatter. Both
+// write straight into the gradients: the backward's temporaries are the tile's
+// lists.
 #pragma once
 
 #include <cmath>
@@ -68,8 +75,7 @@
 namespace mononerd {
 namespace frustum_sampling {
 
-constexpr int64_t kSlab = 4;         // backward: planes per task
-constexpr double kGateFloor = 1e-4;  // backward: below, s_c is re-gathered
+constexpr int64_t kSlab = 4;  // backward: planes per task
 
 // Geometry shared by all items of one call.
 struct Geometry {

@@ -19,10 +19,12 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <climits>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <new>
 #include <optional>
 #include <stdexcept>
 #include <string>
@@ -59,6 +61,23 @@ template <typename T>
 void tanh_list(T* x, int64_t n) {
 #pragma omp simd
   for (int64_t i = 0; i < n; ++i) x[i] = fast_tanh(x[i]);
+}
+
+// x[i] = tanh(x[i]) and d[i] = tanh'(x[i]) = sech^2(x[i]), vectorised. With
+// e = exp(-2|x|): tanh = (1 - e) / (1 + e) (through expm1, as fast_tanh) and
+// sech^2 = 4 e / (1 + e)^2, which keeps the relative accuracy of e where the gate
+// saturates (1 - tanh^2 from a rounded tanh cancels there). NaN stays NaN.
+template <typename T>
+void tanh_sech2_list(T* x, T* d, int64_t n) {
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) {
+    const T v = x[i];
+    const vmath::ExpPair<T> p = vmath::exp_pair(T(-2) * std::fabs(v));
+    const T t = -p.expm1 / (T(2) + p.expm1);
+    const T q = T(1) + p.exp;
+    x[i] = v < T(0) ? -t : t;
+    d[i] = T(4) * p.exp / (q * q);
+  }
 }
 
 // Offsets of the 8 corners relative to corner 0, for strides (sd, sh, sw).
@@ -178,7 +197,18 @@ struct RowBuffer {
     const size_t m = buf.size() / 7;
     rc = RowCoords{p, p + m, p + 2 * m, p + 3 * m, p + 4 * m, p + 5 * m, p + 6 * m};
   }
+  RowBuffer(const RowBuffer&) = delete;  // rc points into buf: a copy would alias it
+  RowBuffer(RowBuffer&&) = default;      // moving the vector keeps its storage
+  RowBuffer& operator=(const RowBuffer&) = delete;
 };
+
+// Test hook (frustum_sampling_fail_task): task k of every later forward and
+// backward call throws std::bad_alloc, as a failed buffer allocation would; -1: off.
+std::atomic<int64_t> g_fail_task{-1};
+
+inline void maybe_fail(int64_t task) {
+  if (task == g_fail_task.load(std::memory_order_relaxed)) throw std::bad_alloc();
+}
 
 template <typename T>
 Args<T> make_args(const py::array& features, const std::optional<py::array>& density,
@@ -644,23 +674,20 @@ void forward_impl(const Args<T>& a, const View<T, 5>& out, int num_threads) {
     _mm_sfence();  // order the non-temporal stores before the task ends
 #endif
   };
-  if (num_threads <= 1 || f.tasks <= 1) {
-    FwdTile<T> t(f.cap);
-    RowBuffer rb(f.tx);
-    std::vector<T> box, obuf(static_cast<size_t>(f.cap * a.C));
-    for (int64_t k = 0; k < f.tasks; ++k) run(k, t, rb, box, obuf);
-    return;
-  }
   // Dynamic schedule: tiles differ a lot in how many points are visible. Each
   // output element is still written by exactly one task with fixed arithmetic.
-#pragma omp parallel num_threads(num_threads)
-  {
-    FwdTile<T> t(f.cap);
-    RowBuffer rb(f.tx);
-    std::vector<T> box, obuf(static_cast<size_t>(f.cap * a.C));
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t k = 0; k < f.tasks; ++k) run(k, t, rb, box, obuf);
-  }
+  struct State {
+    FwdTile<T> t;
+    RowBuffer rb;
+    std::vector<T> box, obuf;
+  };
+  parallel_for_dynamic(
+      f.tasks, num_threads,
+      [&] { return State{FwdTile<T>(f.cap), RowBuffer(f.tx), {}, std::vector<T>(static_cast<size_t>(f.cap * a.C))}; },
+      [&](int64_t k, State& st) {
+        maybe_fail(k);
+        run(k, st.t, st.rb, st.box, st.obuf);
+      });
 }
 
 // ----------------------------------------------------------------------------- backward
@@ -697,10 +724,9 @@ void zero_planes(const View<T, 5>& v, int64_t b, int64_t lo, int64_t hi) {
 
 template <typename T>
 struct Grads {
-  View<const T, 5> g;                   // upstream gradient, shaped like out
-  std::optional<View<const T, 5>> out;  // the forward output (for the density gradient)
-  std::optional<View<T, 5>> gfeat;      // like features (dense)
-  std::optional<View<T, 5>> gden;       // like density (dense)
+  View<const T, 5> g;               // upstream gradient, shaped like out (any strides)
+  std::optional<View<T, 5>> gfeat;  // like features (dense)
+  std::optional<View<T, 5>> gden;   // like density (dense)
 };
 
 // The ix interval of a grid row whose items can have a corner in planes [lo, hi):
@@ -733,48 +759,52 @@ void row_range(const Args<T>& a, const double* c, const double* e, int64_t lo, i
   if (*ie < *ib) *ie = *ib;
 }
 
+
 // The items of one slab that have a corner in it, in the global item order.
 template <typename T>
 struct BwdTile {
   int64_t cap = 0, n = 0;
-  std::vector<int64_t> fb, gfb, gdb, goff, ooff;  // bases: features, dF, dden; G, out
-  std::vector<T> w, gate, coef;                   // weights [cap][8]
-  std::vector<unsigned char> mask, slab_mask;     // in-bounds corners; those also in the slab
-  std::vector<T> gbuf;                            // [cap][C]: G of the items, channels-last
-  int64_t nrun = 0;                               // runs of items with consecutive offsets
+  std::vector<int64_t> fb, gfb, gdb, goff;     // bases: features, dF, dden; offset in G
+  std::vector<int64_t> cell;                   // corner 0's (d0, h0, w0) as one key
+  std::vector<T> w, gate, dgate, dot;          // weights [cap][8]; tanh, sech^2; sum_c G_c s_c
+  std::vector<T> dv;                           // [cap][8]: sum_c G_c F_c[corner k]
+  std::vector<unsigned char> mask, slab_mask;  // in-bounds corners; those also in the slab
+  std::vector<T> gbuf;                         // [cap][C]: G of the items, channels-last
+  int64_t nrun = 0;                            // runs of items with consecutive G offsets
   std::vector<int64_t> run_start, run_len;
-  int64_t ngroup = 0;                             // groups of items with the same corners
-  std::vector<int64_t> group_start;               // [ngroup + 1]
+  int64_t ngroup = 0;                          // groups of items with the same corners
+  std::vector<int64_t> group_start;            // [ngroup + 1]
 
-  // gbuf_channels: C for the vector-over-C scatter, 0 for the channel pass.
+  // gbuf_channels: C for the vector-over-C pass, 0 for the channel pass.
   BwdTile(int64_t c, int64_t gbuf_channels) : cap(c) {
     const size_t s = static_cast<size_t>(c);
-    fb.resize(s), gfb.resize(s), gdb.resize(s), goff.resize(s), ooff.resize(s);
-    w.resize(8 * s), gate.resize(s), coef.resize(s), mask.resize(s), slab_mask.resize(s);
+    fb.resize(s), gfb.resize(s), gdb.resize(s), goff.resize(s), cell.resize(s);
+    w.resize(8 * s), gate.resize(s), dgate.resize(s), dot.resize(s), dv.resize(8 * s);
+    mask.resize(s), slab_mask.resize(s);
     gbuf.resize(s * static_cast<size_t>(gbuf_channels));
     run_start.resize(s), run_len.resize(s), group_start.resize(s + 1);
   }
 
-  // Split the items into groups of consecutive items with the same corner cells in
-  // the slab (base and mask): far from the camera, a few voxels in a row share them.
+  // Split the items into groups of consecutive items with the same corner cells
+  // (and the same corners in the slab): far from the camera, a few voxels in a row
+  // share them. A tile holds one batch item, so the cell identifies the corners.
   void find_groups() {
     ngroup = 0;
     for (int64_t i = 0; i < n; ++i)
-      if (i == 0 || gfb[static_cast<size_t>(i)] != gfb[static_cast<size_t>(i - 1)] ||
+      if (i == 0 || cell[static_cast<size_t>(i)] != cell[static_cast<size_t>(i - 1)] ||
           slab_mask[static_cast<size_t>(i)] != slab_mask[static_cast<size_t>(i - 1)])
         group_start[static_cast<size_t>(ngroup++)] = i;
     group_start[static_cast<size_t>(ngroup)] = n;
   }
 
-  // Split the items into runs whose G (and, with_out, out) offsets follow each other
-  // with unit stride: one grid-row segment each (single items unless `unit`, the
-  // arrays having unit stride along x).
-  void find_runs(bool with_out, bool unit = true) {
+  // Split the items into runs whose G offsets follow each other with unit stride:
+  // one grid-row segment each (single items unless `unit`, G having unit stride
+  // along x).
+  void find_runs(bool unit) {
     nrun = 0;
     for (int64_t i = 0; i < n;) {
       int64_t j = i + 1;
-      while (unit && j < n && goff[static_cast<size_t>(j)] == goff[static_cast<size_t>(j - 1)] + 1 &&
-             (!with_out || ooff[static_cast<size_t>(j)] == ooff[static_cast<size_t>(j - 1)] + 1))
+      while (unit && j < n && goff[static_cast<size_t>(j)] == goff[static_cast<size_t>(j - 1)] + 1)
         ++j;
       run_start[static_cast<size_t>(nrun)] = i;
       run_len[static_cast<size_t>(nrun++)] = j - i;
@@ -783,7 +813,7 @@ struct BwdTile {
   }
 };
 
-// Per-task buffers of the backward.
+// Per-thread buffers of the backward.
 template <typename T>
 struct BwdWork {
   BwdTile<T> tile;
@@ -795,13 +825,16 @@ struct BwdWork {
 
 template <typename T>
 struct Backward {
+  typedef T V8 __attribute__((vector_size(8 * sizeof(T))));  // one value per corner
+
   const Args<T>& a;
   const Grads<T>& gr;
   CornerOffsets cof, cog, cod;
   // How the feature gradient is scattered. Unit channel stride (or C = 1): item by
-  // item, a vector loop over C per corner, from G gathered into gbuf [n][C].
-  // Channel-strided (dense NCDHW): channel by channel over the tile (channel_pass),
-  // so that no temporary beyond the tile's lists is needed.
+  // item, a vector loop over C per corner, from G gathered into gbuf [n][C]
+  // (vector_pass). Channel-strided (dense NCDHW), or no feature gradient: channel by
+  // channel over the tile (channel_pass), so that no temporary beyond the tile's
+  // lists is needed.
   bool vector_c = false;
 
   Backward(const Args<T>& args, const Grads<T>& grads)
@@ -816,8 +849,8 @@ struct Backward {
   int64_t gbuf_channels() const { return vector_c ? a.C : 0; }
 
   // Append an item if it has a corner in [lo, hi).
-  inline void add(BwdTile<T>& t, int64_t b, const Corners& s, int64_t goff, int64_t ooff,
-                  int64_t lo, int64_t hi) const {
+  inline void add(BwdTile<T>& t, int64_t b, const Corners& s, int64_t goff, int64_t lo,
+                  int64_t hi) const {
     const unsigned sm = s.mask & corner_mask(axis_bits(s.d0, lo, hi), 3u, 3u);
     if (sm == 0) return;
     const size_t i = static_cast<size_t>(t.n++);
@@ -828,6 +861,8 @@ struct Backward {
     t.mask[i] = static_cast<unsigned char>(s.mask);
     t.slab_mask[i] = static_cast<unsigned char>(sm);
     t.fb[i] = a.feat_base(b, s);
+    // make_corners clamps the indices to [-2, size + 1]: the key is unique per cell.
+    t.cell[i] = ((s.d0 + 2) * (a.geo.H + 4) + (s.h0 + 2)) * (a.geo.W + 4) + (s.w0 + 2);
     if (gr.gfeat) {
       const View<T, 5>& G = *gr.gfeat;
       t.gfb[i] = b * G.stride[0] + s.d0 * G.stride[2] + s.h0 * G.stride[3] + s.w0 * G.stride[4];
@@ -837,61 +872,37 @@ struct Backward {
       t.gdb[i] = b * G.stride[0] + s.d0 * G.stride[2] + s.h0 * G.stride[3] + s.w0 * G.stride[4];
     }
     t.goff[i] = goff;
-    t.ooff[i] = ooff;
   }
 
-  // sum_c G_c s_c for item i, re-gathering s_c from the features.
-  T dot_from_features(const BwdTile<T>& t, int64_t i) const {
-    const int64_t C = a.C;
-    const View<const T, 5>& F = a.feat;
-    const T* Gp = gr.g.data + t.goff[static_cast<size_t>(i)];
-    const unsigned m = t.mask[static_cast<size_t>(i)];
-    T dot = T(0);
-    for (int64_t c = 0; c < C; ++c) {
-      const int64_t base = t.fb[static_cast<size_t>(i)] + c * F.stride[1];
-      T s = T(0);
-      for (int k = 0; k < 8; ++k)
-        if (m >> k & 1u) s += t.w[static_cast<size_t>(8 * i + k)] * F.data[base + cof.o[k]];
-      dot += Gp[c * gr.g.stride[1]] * s;
-    }
-    return dot;
-  }
-
-  // G of the tile's items into gbuf [n][C] (vector_c path). With unit channel stride
-  // (with_dot: also dot_i = sum_c G_c out_c, in the same pass) a row copy per item;
-  // channel-strided G is transposed run by run (prefetched first: many misses in flight).
-  void gather_g(BwdTile<T>& t, bool with_dot) const {
+  // G of the tile's items into gbuf [n][C] (vector_c path): a row copy per item
+  // with unit channel stride, a fill with channel stride 0 (G broadcast over the
+  // channels, e.g. the gradient of a sum); channel-strided G with unit stride along
+  // x is transposed run by run (prefetched first: many misses in flight), any other
+  // layout is read element by element.
+  void gather_g(BwdTile<T>& t) const {
     const int64_t C = a.C, n = t.n;
     const int64_t gsc = gr.g.stride[1];
     T* gb = t.gbuf.data();
-    T* dot = t.coef.data();
     if (gsc == 1 || C == 1) {
-      const int64_t osc = with_dot ? gr.out->stride[1] : 0;
       for (int64_t i = 0; i < n; ++i) {
         const T* gp = gr.g.data + t.goff[static_cast<size_t>(i)];
-        T* dst = gb + i * C;
-        std::copy(gp, gp + C, dst);
-        if (!with_dot) continue;
-        const T* op = gr.out->data + t.ooff[static_cast<size_t>(i)];
-        T s = T(0);
-        if (osc == 1) {
-#pragma omp simd reduction(+ : s)
-          for (int64_t c = 0; c < C; ++c) s += dst[c] * op[c];
-        } else {
-          for (int64_t c = 0; c < C; ++c) s += dst[c] * op[c * osc];
-        }
-        dot[i] = s;
+        std::copy(gp, gp + C, gb + i * C);
       }
       return;
     }
-    if (gr.g.stride[4] != 1) {  // generic strides: element by element
+    if (gsc == 0) {
+      for (int64_t i = 0; i < n; ++i)
+        std::fill(gb + i * C, gb + (i + 1) * C, gr.g.data[t.goff[static_cast<size_t>(i)]]);
+      return;
+    }
+    if (gr.g.stride[4] != 1) {
       for (int64_t c = 0; c < C; ++c) {
         const T* gp = gr.g.data + c * gsc;
         for (int64_t i = 0; i < n; ++i) gb[i * C + c] = gp[t.goff[static_cast<size_t>(i)]];
       }
       return;
     }
-    t.find_runs(false);
+    t.find_runs(true);
     for (int64_t c = 0; c < C; ++c)
       for (int64_t r = 0; r < t.nrun; ++r)
         prefetch_run(gr.g.data + c * gsc + t.goff[static_cast<size_t>(t.run_start[static_cast<size_t>(r)])],
@@ -902,102 +913,141 @@ struct Backward {
     }
   }
 
-  // Channel c of the feature gradient, dF_c[corner_k] += w_k G_c gate. The terms of a
-  // group (items with the same corners) are summed first, in the tile order: one
-  // read-modify-write per corner and group rather than per item.
-  void scatter_channel(const BwdTile<T>& t, const T* Gc, T* dF) const {
-    typedef T V8 __attribute__((vector_size(8 * sizeof(T))));  // the 8 corner terms
-    const int64_t* o = cog.o;
-    for (int64_t gi = 0; gi < t.ngroup; ++gi) {
-      const int64_t i0 = t.group_start[static_cast<size_t>(gi)];
-      const int64_t i1 = t.group_start[static_cast<size_t>(gi) + 1];
-      V8 acc = {};  // a register: no round trip through the stack per group
-      for (int64_t i = i0; i < i1; ++i) {
-        const T v = Gc[t.goff[static_cast<size_t>(i)]] * t.gate[static_cast<size_t>(i)];
-        V8 wi;
-        std::memcpy(&wi, t.w.data() + 8 * i, sizeof(V8));
-        acc += wi * v;
+  // Item by item over gbuf (unit channel stride gradient). kGrad: the feature
+  // gradient, a vector loop over C per corner in the slab. kDot: dot_i =
+  // sum_k w_k (sum_c G_c F_c[corner k]) over the in-bounds corners, re-gathered
+  // from the features (a vector reduction over C per corner).
+  template <bool kGrad, bool kDot>
+  void vector_pass(BwdTile<T>& t, T* gv) const {
+    const int64_t C = a.C, fsc = a.feat.stride[1];
+    for (int64_t i = 0; i < t.n; ++i) {
+      const size_t u = static_cast<size_t>(i);
+      const T* gp = t.gbuf.data() + i * C;
+      const T* wi = t.w.data() + 8 * i;
+      if (kGrad) {
+        const T g = t.gate[u];
+#pragma omp simd
+        for (int64_t c = 0; c < C; ++c) gv[c] = gp[c] * g;
+        const unsigned m = t.slab_mask[u];
+        const int64_t base = t.gfb[u];  // corner 0 may be outside
+        T* dst = gr.gfeat->data;
+        for (int k = 0; k < 8; ++k) {
+          if (!(m >> k & 1u)) continue;
+          const T wk = wi[k];
+          T* q = dst + (base + cog.o[k]);
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) q[c] += wk * gv[c];
+        }
       }
-      const unsigned m = t.slab_mask[static_cast<size_t>(i0)];
-      const int64_t b = t.gfb[static_cast<size_t>(i0)];  // corner 0 may be outside
-      if (m == 0xFFu) {
-        for (int k = 0; k < 8; ++k) dF[b + o[k]] += acc[k];
-      } else {
-        for (int k = 0; k < 8; ++k)
-          if (m >> k & 1u) dF[b + o[k]] += acc[k];
+      if (kDot) {
+        const unsigned m = t.mask[u];
+        const int64_t base = t.fb[u];
+        T dot = T(0);
+        for (int k = 0; k < 8; ++k) {
+          if (!(m >> k & 1u)) continue;
+          const T* fk = a.feat.data + (base + cof.o[k]);
+          T dk = T(0);
+          if (fsc == 1) {
+#pragma omp simd reduction(+ : dk)
+            for (int64_t c = 0; c < C; ++c) dk += gp[c] * fk[c];
+          } else {
+            for (int64_t c = 0; c < C; ++c) dk += gp[c] * fk[c * fsc];
+          }
+          dot += wi[k] * dk;
+        }
+        t.dot[u] = dot;
       }
     }
   }
 
-  // Channel by channel over the tile (channel-strided G, out, dF). with_dot:
-  // dot_i = sum_c G_c out_c (summed in channel order), run by run (G_c and out_c
-  // are contiguous along a run; the same run kAhead channels on is prefetched
-  // meanwhile). scatter: the feature gradient (scatter_channel); the tile's weights
+  // Channel by channel over the tile (any layout of G and of the features). Per
+  // group of items with the same corners and per channel c: kDot loads the 8
+  // feature values F_c[corner k] once and adds G_c F_c[corner k] to each item's
+  // dv (then dot_i = sum_k w_k dv_ik); kScatter sums the items' terms
+  // w_k G_c gate into one read-modify-write per corner of dF_c. The tile's weights
   // and bases serve every channel, and one channel's targets are the few lines of
-  // its planes around the tile's corners.
-  void channel_pass(BwdTile<T>& t, bool with_dot, bool scatter) const {
+  // its planes around the tile's corners. G's runs kAhead channels on are
+  // prefetched meanwhile.
+  template <bool kDot, bool kScatter>
+  void channel_pass(BwdTile<T>& t) const {
     constexpr int64_t kAhead = 2;
-    const int64_t C = a.C, gsc = gr.g.stride[1], osc = with_dot ? gr.out->stride[1] : 0;
-    T* dot = t.coef.data();
-    if (with_dot) std::fill(dot, dot + t.n, T(0));
-    // Runs need unit strides along x; otherwise every run is one item.
-    t.find_runs(with_dot, gr.g.stride[4] == 1 && (!with_dot || gr.out->stride[4] == 1));
-    if (scatter) t.find_groups();
+    const int64_t C = a.C, n = t.n, gsc = gr.g.stride[1], fsc = a.feat.stride[1];
+    const int64_t* oF = cof.o;
+    const int64_t* oG = cog.o;
+    T* dv = t.dv.data();
+    if (kDot) std::fill(dv, dv + 8 * n, T(0));
+    t.find_groups();
+    t.find_runs(gr.g.stride[4] == 1);
     for (int64_t c = 0; c < C; ++c) {
       const T* Gc = gr.g.data + c * gsc;
-      const T* Oc = with_dot ? gr.out->data + c * osc : nullptr;
-      const bool ahead = c + kAhead < C;
-      for (int64_t r = 0; r < t.nrun; ++r) {
-        const int64_t i0 = t.run_start[static_cast<size_t>(r)], len = t.run_len[static_cast<size_t>(r)];
-        const T* gp = Gc + t.goff[static_cast<size_t>(i0)];
-        const T* op = with_dot ? Oc + t.ooff[static_cast<size_t>(i0)] : nullptr;
-        if (ahead) {
-          prefetch_run(gp + kAhead * gsc, len);
-          if (with_dot) prefetch_run(op + kAhead * osc, len);
+      const T* Fc = a.feat.data + c * fsc;
+      T* dF = kScatter ? gr.gfeat->data + c * gr.gfeat->stride[1] : nullptr;
+      if (gsc != 0 && c + kAhead < C)
+        for (int64_t r = 0; r < t.nrun; ++r)
+          prefetch_run(Gc + kAhead * gsc + t.goff[static_cast<size_t>(t.run_start[static_cast<size_t>(r)])],
+                       t.run_len[static_cast<size_t>(r)]);
+      for (int64_t gi = 0; gi < t.ngroup; ++gi) {
+        const int64_t i0 = t.group_start[static_cast<size_t>(gi)];
+        const int64_t i1 = t.group_start[static_cast<size_t>(gi) + 1];
+        V8 f = {};
+        if (kDot) {
+          const unsigned m = t.mask[static_cast<size_t>(i0)];
+          const int64_t b = t.fb[static_cast<size_t>(i0)];  // corner 0 may be outside
+          if (m == 0xFFu) {
+            for (int k = 0; k < 8; ++k) f[k] = Fc[b + oF[k]];
+          } else {
+            for (int k = 0; k < 8; ++k)
+              if (m >> k & 1u) f[k] = Fc[b + oF[k]];
+          }
         }
-        if (with_dot) {
-          T* d = dot + i0;
-#pragma omp simd
-          for (int64_t j = 0; j < len; ++j) d[j] += gp[j] * op[j];
+        V8 acc = {};  // a register: no round trip through the stack per group
+        for (int64_t i = i0; i < i1; ++i) {
+          const T gval = Gc[t.goff[static_cast<size_t>(i)]];
+          if (kDot) {
+            V8 d;
+            std::memcpy(&d, dv + 8 * i, sizeof(V8));
+            d += f * gval;
+            std::memcpy(dv + 8 * i, &d, sizeof(V8));
+          }
+          if (kScatter) {
+            V8 wi;
+            std::memcpy(&wi, t.w.data() + 8 * i, sizeof(V8));
+            acc += wi * (gval * t.gate[static_cast<size_t>(i)]);
+          }
+        }
+        if (kScatter) {
+          const unsigned m = t.slab_mask[static_cast<size_t>(i0)];
+          const int64_t b = t.gfb[static_cast<size_t>(i0)];  // corner 0 may be outside
+          if (m == 0xFFu) {
+            for (int k = 0; k < 8; ++k) dF[b + oG[k]] += acc[k];
+          } else {
+            for (int k = 0; k < 8; ++k)
+              if (m >> k & 1u) dF[b + oG[k]] += acc[k];
+          }
         }
       }
-      if (scatter) scatter_channel(t, Gc, gr.gfeat->data + c * gr.gfeat->stride[1]);
+    }
+    if (kDot) {
+      for (int64_t i = 0; i < n; ++i) {
+        const T* wi = t.w.data() + 8 * i;
+        const T* d = dv + 8 * i;
+        T s = T(0);
+        for (int k = 0; k < 8; ++k) s += wi[k] * d[k];  // out-of-bounds corners: d = 0
+        t.dot[static_cast<size_t>(i)] = s;
+      }
     }
   }
 
-  void density_grad(BwdTile<T>& t) const {
-    const int64_t n = t.n;
-    T* dot = t.coef.data();
+  // dden[corner_k] += w_k dot_i sech^2(x_i) over the corners in the slab.
+  void density_grad(const BwdTile<T>& t) const {
     T* gd = gr.gden->data;
-    for (int64_t i = 0; i < n; ++i) {
-      const T g = t.gate[static_cast<size_t>(i)];
-      // s_c = out_c / gate, unless the gate is too small to divide by.
-      const T coef = std::fabs(g) >= T(kGateFloor) ? dot[i] / g * (T(1) - g * g)
-                                                   : dot_from_features(t, i) * (T(1) - g * g);
-      const unsigned m = t.slab_mask[static_cast<size_t>(i)];
-      const int64_t base = t.gdb[static_cast<size_t>(i)];
+    for (int64_t i = 0; i < t.n; ++i) {
+      const size_t u = static_cast<size_t>(i);
+      const T coef = t.dot[u] * t.dgate[u];
+      const unsigned m = t.slab_mask[u];
+      const int64_t base = t.gdb[u];
       for (int k = 0; k < 8; ++k)
         if (m >> k & 1u) gd[base + cod.o[k]] += t.w[static_cast<size_t>(8 * i + k)] * coef;
-    }
-  }
-
-  // Vector-over-C scatter into a gradient with unit channel stride.
-  void feature_grad(const BwdTile<T>& t, T* dst, T* gv) const {
-    const int64_t C = a.C;
-    for (int64_t i = 0; i < t.n; ++i) {
-      const T* gp = t.gbuf.data() + i * C;
-      const T g = t.gate[static_cast<size_t>(i)];
-#pragma omp simd
-      for (int64_t c = 0; c < C; ++c) gv[c] = gp[c] * g;
-      const unsigned m = t.slab_mask[static_cast<size_t>(i)];
-      const int64_t base = t.gfb[static_cast<size_t>(i)];  // corner 0 may be outside
-      for (int k = 0; k < 8; ++k) {
-        if (!(m >> k & 1u)) continue;
-        const T wk = t.w[static_cast<size_t>(8 * i + k)];
-        T* q = dst + (base + cog.o[k]);
-#pragma omp simd
-        for (int64_t c = 0; c < C; ++c) q[c] += wk * gv[c];
-      }
     }
   }
 
@@ -1005,20 +1055,24 @@ struct Backward {
     BwdTile<T>& t = wk.tile;
     if (t.n == 0) return;
     if (a.den)
-      tanh_list(t.gate.data(), t.n);
+      tanh_sech2_list(t.gate.data(), t.dgate.data(), t.n);
     else
       std::fill(t.gate.begin(), t.gate.begin() + t.n, T(1));
-    const bool with_dot = gr.gden.has_value();
-    if (vector_c) {
-      // The dot comes with the row copy of unit-channel-stride G, else from a channel pass.
-      const bool row_dot = with_dot && (a.C == 1 || gr.g.stride[1] == 1);
-      gather_g(t, row_dot);
-      if (with_dot && !row_dot) channel_pass(t, true, false);
-      feature_grad(t, gr.gfeat->data, wk.gv.data());
-    } else {
-      channel_pass(t, with_dot, gr.gfeat.has_value());
+    const bool need_f = gr.gfeat.has_value(), need_d = gr.gden.has_value();
+    if (vector_c) {  // implies need_f
+      gather_g(t);
+      if (need_d)
+        vector_pass<true, true>(t, wk.gv.data());
+      else
+        vector_pass<true, false>(t, wk.gv.data());
+    } else if (need_f && need_d) {
+      channel_pass<true, true>(t);
+    } else if (need_f) {
+      channel_pass<false, true>(t);
+    } else if (need_d) {
+      channel_pass<true, false>(t);
     }
-    if (with_dot) density_grad(t);
+    if (need_d) density_grad(t);
     t.n = 0;
   }
 
@@ -1045,8 +1099,7 @@ struct Backward {
           row_coords(c, e, ib, static_cast<int>(ie - ib), a.geo, wk.rows.rc);
           for (int64_t ix = ib; ix < ie; ++ix) {
             if (!row_corners(wk.rows.rc, static_cast<int>(ix - ib), a.geo, &s)) continue;
-            add(t, b, s, item_offset(gr.g, b, iz, iy, ix),
-                gr.out ? item_offset(*gr.out, b, iz, iy, ix) : 0, lo, hi);
+            add(t, b, s, item_offset(gr.g, b, iz, iy, ix), lo, hi);
           }
         }
       flush(wk);
@@ -1065,8 +1118,7 @@ struct Backward {
         if (t.n == t.cap) flush(wk);
         const int64_t n = items[j] % a.NX;
         if (!a.point_corners(b, n, &s)) continue;
-        add(t, b, s, item_offset(gr.g, b, 0, 0, n), gr.out ? item_offset(*gr.out, b, 0, 0, n) : 0,
-            lo, hi);
+        add(t, b, s, item_offset(gr.g, b, 0, 0, n), lo, hi);
       }
       flush(wk);
     }
@@ -1120,18 +1172,13 @@ void backward_impl(const Args<T>& a, const Grads<T>& grads, int num_threads) {
     }
   };
   const int64_t nx = a.pts ? 1 : a.NX;
-  if (num_threads <= 1 || slabs <= 1) {
-    BwdWork<T> wk(cap, nx, a.C, bw.gbuf_channels());
-    for (int64_t s = 0; s < slabs; ++s) run(s, wk);
-    return;
-  }
   // Each slab is one task writing only its own planes: any schedule gives the same bits.
-#pragma omp parallel num_threads(num_threads)
-  {
-    BwdWork<T> wk(cap, nx, a.C, bw.gbuf_channels());
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t s = 0; s < slabs; ++s) run(s, wk);
-  }
+  parallel_for_dynamic(
+      slabs, num_threads, [&] { return BwdWork<T>(cap, nx, a.C, bw.gbuf_channels()); },
+      [&](int64_t s, BwdWork<T>& wk) {
+        maybe_fail(s);
+        run(s, wk);
+      });
 }
 
 // ----------------------------------------------------------------------------- entry points
@@ -1177,12 +1224,11 @@ void backward_typed(const py::array& features, const std::optional<py::array>& d
                     const std::array<int64_t, 3>& grid_shape, const std::array<double, 3>& origin,
                     const std::array<double, 3>& step, const std::array<double, 2>& image_size,
                     const std::array<double, 2>& depth_range, const py::array& g_out,
-                    const std::optional<py::array>& out,
                     const std::optional<py::array>& grad_features,
                     const std::optional<py::array>& grad_density, int num_threads) {
   const Args<T> a = make_args<T>(features, density, mats, points, grid_shape, origin, step,
                                  image_size, depth_range);
-  Grads<T> gr{view<const T, 5>(g_out, "g_out"), std::nullopt, std::nullopt, std::nullopt};
+  Grads<T> gr{view<const T, 5>(g_out, "g_out"), std::nullopt, std::nullopt};
   check_shape(gr.g, {a.B, a.C, a.NZ, a.NY, a.NX}, "g_out");
   if (grad_features) {
     gr.gfeat = view<T, 5>(*grad_features, "grad_features", true);
@@ -1192,9 +1238,6 @@ void backward_typed(const py::array& features, const std::optional<py::array>& d
   }
   if (grad_density) {
     if (!a.den) throw std::invalid_argument("grad_density: given without density");
-    if (!out) throw std::invalid_argument("out: the forward output is needed for grad_density");
-    gr.out = view<const T, 5>(*out, "out");
-    check_shape(*gr.out, {a.B, a.C, a.NZ, a.NY, a.NX}, "out");
     gr.gden = view<T, 5>(*grad_density, "grad_density", true);
     check_shape(*gr.gden, {a.B, 1, a.geo.D, a.geo.H, a.geo.W}, "grad_density");
     if (!dense_nc(*gr.gden)) throw std::invalid_argument("grad_density: must be contiguous");
@@ -1233,17 +1276,24 @@ void bind_frustum_sampling(py::module_& m) {
          const std::array<int64_t, 3>& grid_shape, const std::array<double, 3>& origin,
          const std::array<double, 3>& step, const std::array<double, 2>& image_size,
          const std::array<double, 2>& depth_range, const py::array& g_out,
-         const std::optional<py::array>& out, const std::optional<py::array>& grad_features,
+         const std::optional<py::array>& grad_features,
          const std::optional<py::array>& grad_density, int num_threads) {
         auto f = is_double(features) ? backward_typed<double> : backward_typed<float>;
         f(features, density, mats, points, grid_shape, origin, step, image_size, depth_range,
-          g_out, out, grad_features, grad_density, num_threads);
+          g_out, grad_features, grad_density, num_threads);
       },
       py::arg("features"), py::arg("density"), py::arg("mats"), py::arg("points"),
       py::arg("grid_shape"), py::arg("origin"), py::arg("step"), py::arg("image_size"),
-      py::arg("depth_range"), py::arg("g_out"), py::arg("out"), py::arg("grad_features"),
+      py::arg("depth_range"), py::arg("g_out"), py::arg("grad_features"),
       py::arg("grad_density"), py::arg("num_threads"),
-      "Fused frustum sampling backward: writes grad_features / grad_density (deterministic).");
+      "Fused frustum sampling backward: writes grad_features / grad_density (deterministic; "
+      "the density gradient re-gathers the features, the forward output is not needed).");
+  m.def(
+      "frustum_sampling_fail_task",
+      [](int64_t task) { g_fail_task.store(task, std::memory_order_relaxed); },
+      py::arg("task"),
+      "Test hook: task `task` of every later frustum sampling forward / backward call throws "
+      "std::bad_alloc (MemoryError in Python), as a failed allocation would; -1 turns it off.");
 }
 
 }  // namespace mononerd

@@ -59,9 +59,13 @@ Gradients flow to ``features``, ``density`` and ``volume`` only (``proj``, ``poi
 ``cam_from_grid`` and the grid are constants). The CPU backward is deterministic,
 bitwise the same for any thread count and any run: the D axis of the gradients is
 cut into fixed slabs of 4 planes and each slab has one writer that adds its terms in
-a fixed order (no atomics). The density gradient reads sum_c G_c s_c off the saved
-output (s_c = out_c / gate; re-gathered where the gate is below 1e-4). The Triton
-backward uses atomic adds (not bitwise reproducible on a GPU).
+a fixed order (no atomics). The backward does not read the forward's output (the
+density gradient re-gathers the feature samples s_c for sum_c G_c s_c), so the output
+may be modified in place (``out.relu_()``) before it runs. Every backend takes the
+gate's derivative as sech^2(x) = 4 e / (1 + e)^2, e = exp(-2|x|), which stays accurate
+where the gate saturates. The upstream gradient may have any strides (a broadcast
+one, from ``out.sum()``, included). The Triton backward uses atomic adds (not bitwise
+reproducible on a GPU).
 """
 
 from __future__ import annotations
@@ -200,6 +204,28 @@ def _grid_sample(volume: Tensor, g: Tensor, valid: Tensor) -> Tensor:
     return F.grid_sample(volume, g, mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
+class _Tanh(torch.autograd.Function):
+    """tanh with the derivative sech^2(x) = 4 e / (1 + e)^2, e = exp(-2|x|): as accurate
+    as e where the gate saturates (autograd's 1 - tanh(x)^2 of the rounded tanh cancels
+    there: float32 x = 7.5 is 2.6% off). Twice differentiable (the backward is torch ops)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(x: Tensor) -> Tensor:
+        return torch.tanh(x)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0])
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (x,) = ctx.saved_tensors
+        e = torch.exp(-2.0 * x.abs())
+        return grad * (4.0 * e / (1.0 + e) ** 2)
+
+
 def frustum_to_voxel_reference(features: Tensor, proj: Tensor, image_size: tuple[float, float],
                                depth_range: tuple[float, float], grid: VoxelGrid,
                                density: Optional[Tensor] = None,
@@ -207,7 +233,8 @@ def frustum_to_voxel_reference(features: Tensor, proj: Tensor, image_size: tuple
     """Pure-PyTorch definition of :func:`frustum_to_voxel` (validated arguments).
 
     Builds the [B, NZ, NY, NX, 3] sampling grid and calls ``F.grid_sample`` for the
-    features and the density, as the authors' code does.
+    features and the density, as the authors' code does (the tanh's derivative is taken
+    as 4 e / (1 + e)^2 rather than 1 - tanh^2, see ``_Tanh``).
     """
     B = features.shape[0]
     dt, dev = features.dtype, features.device
@@ -221,7 +248,7 @@ def frustum_to_voxel_reference(features: Tensor, proj: Tensor, image_size: tuple
     g, valid = normalised_coords(cam.reshape(B, nz, ny, nx, 3), proj, image_size, depth_range)
     out = _grid_sample(features, g, valid)
     if density is not None:
-        out = out * torch.tanh(_grid_sample(density, g, valid))
+        out = out * _Tanh.apply(_grid_sample(density, g, valid))
     return torch.where(valid[:, None, ..., 0], out, torch.zeros_like(out))
 
 
@@ -287,7 +314,7 @@ def _(features, density, mats, points, grid_shape, origin, step, image_size, dep
 
 
 @torch.library.custom_op("mononerd::frustum_sampling_bwd", mutates_args=())
-def _fused_backward(g_out: Tensor, out: Optional[Tensor], features: Tensor,
+def _fused_backward(g_out: Tensor, features: Tensor,
                     density: Optional[Tensor], mats: Tensor,
                     points: Optional[Tensor], grid_shape: list[int], origin: list[float],
                     step: list[float], image_size: list[float], depth_range: list[float],
@@ -315,14 +342,13 @@ def _fused_backward(g_out: Tensor, out: Optional[Tensor], features: Tensor,
     _ext.ext().frustum_sampling_backward(
         a(features), a(density), a(mats), a(points), tuple(grid_shape), tuple(origin),
         tuple(step), tuple(image_size), tuple(depth_range), a(g_out),
-        a(out) if need_density else None,
         a(grad_f) if need_features else None, a(grad_d) if need_density else None,
         _ext.num_threads())
     return grad_f, grad_d
 
 
 @_fused_backward.register_fake
-def _(g_out, out, features, density, mats, points, grid_shape, origin, step, image_size,
+def _(g_out, features, density, mats, points, grid_shape, origin, step, image_size,
       depth_range, need_features, need_density, backend):
     need_density = need_density and density is not None
     grad_f = (torch.empty_like(features, memory_format=_memory_format(features))
@@ -336,20 +362,19 @@ def _setup_context(ctx, inputs, output):
     (features, density, mats, points, grid_shape, origin, step, image_size, depth_range,
      backend) = inputs
     ctx.params = (grid_shape, origin, step, image_size, depth_range, backend)
-    # The C++ density gradient reads sum_c G_c s_c off the output (s_c = out_c / gate).
-    saved_out = output if density is not None and backend != "triton" else None
-    ctx.save_for_backward(features, density, mats, points, saved_out)
+    # Not the output: the backward re-gathers what it needs from the inputs, so the
+    # output may be modified in place (out.relu_()) before the backward runs.
+    ctx.save_for_backward(features, density, mats, points)
 
 
 def _backward(ctx, g_out):
-    features, density, mats, points, out = ctx.saved_tensors
+    features, density, mats, points = ctx.saved_tensors
     grid_shape, origin, step, image_size, depth_range, backend = ctx.params
     need_f = ctx.needs_input_grad[0]
     need_d = density is not None and ctx.needs_input_grad[1]
     if not (need_f or need_d):
         return (None,) * 10
-    grad_f, grad_d = _fused_backward(g_out, out if need_d else None, features, density, mats,
-                                     points, grid_shape,
+    grad_f, grad_d = _fused_backward(g_out, features, density, mats, points, grid_shape,
                                      origin, step, image_size, depth_range, need_f, need_d,
                                      backend)
     return (grad_f if need_f else None, grad_d if need_d else None) + (None,) * 8

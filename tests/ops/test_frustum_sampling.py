@@ -137,8 +137,8 @@ def test_cpp_matches_reference_float32(cl, gated, cam, C):
 @needs_cpp
 @pytest.mark.parametrize("cl", [False, True])
 def test_cpp_density_gradient_at_small_gates(cl):
-    """Where tanh(density) is (nearly) 0 the fused backward re-gathers the features
-    instead of dividing the saved output by the gate."""
+    """Where tanh(density) is (nearly) 0 the density gradient is still right (the fused
+    backward re-gathers the feature samples; nothing is divided by the gate)."""
     f, d = volumes(C=6, cl=cl)
     d = d * 1e-6
     d[0] = 0.0
@@ -164,8 +164,8 @@ def test_cpp_density_gradient_at_small_gates(cl):
 def test_cpp_backward_paths(cl, g_layout, wrt):
     """Every pairing of the features' layout, the upstream gradient's layout and the
     inputs that need a gradient: the CPU backward scatters vector over C or channel
-    by channel, and takes sum_c G_c out_c from G's rows or from a channel pass. Ten
-    planes: three slabs, items on both sides of the slab borders."""
+    by channel, and re-gathers sum_c G_c s_c next to the vector scatter or in a
+    channel pass. Ten planes: three slabs, items on both sides of the slab borders."""
     f, d = volumes(C=7, D=10, cl=cl)
     proj = make_proj(2)
     shape = (2, 7, *GRID.shape)
@@ -598,9 +598,9 @@ def test_cpp_kernel_rejects_bad_arrays():
     with pytest.raises(ValueError, match="depth_range"):
         C.frustum_sampling_forward(f, None, mats, None, *geo[:4], (2.0, 2.0), out, 1)
     with pytest.raises(ValueError, match="grad_features"):
-        C.frustum_sampling_backward(f, None, mats, None, *geo, out, None, f[:, :, ::2], None, 1)
+        C.frustum_sampling_backward(f, None, mats, None, *geo, out, f[:, :, ::2], None, 1)
     with pytest.raises(ValueError, match="grad_density"):
-        C.frustum_sampling_backward(f, None, mats, None, *geo, out, None, None, f[:, :1], 1)
+        C.frustum_sampling_backward(f, None, mats, None, *geo, out, None, f[:, :1], 1)
 
 
 # --------------------------------------------------------------------------- torch.compile
@@ -669,3 +669,136 @@ def test_opcheck_custom_ops(with_points):
     torch.library.opcheck(_fused_forward, args,
                           test_utils=("test_schema", "test_faketensor",
                                       "test_autograd_registration", "test_aot_dispatch_dynamic"))
+
+
+# --------------------------------------------------------------------------- backward robustness
+
+ALL_BACKENDS = EDGE_BACKENDS + (["triton"] if TRITON_OK else [])
+
+
+def _tiny_case(dtype, seed=0):
+    """A tiny gated case that the Triton interpreter runs in a few programs."""
+    g = torch.Generator().manual_seed(seed)
+    f = torch.randn(1, 3, 4, 5, 6, generator=g, dtype=dtype)
+    d = torch.randn(1, 1, 4, 5, 6, generator=g, dtype=dtype)
+    proj = torch.tensor([[[10.0, 0, 5.0, 0], [0, 10.0, 4.0, 0], [0, 0, 1, 0]]], dtype=dtype)
+    grid = VoxelGrid(x=(2.0, 5.0), y=(-1.5, 1.5), z=(-1.0, 1.0), voxel_size=(0.5, 0.5, 0.5))
+    return f, d, proj, grid
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("wrt", ["both", "density"])
+def test_inplace_on_the_output(backend, dtype, wrt):
+    """out.relu_() after the op (an in-place activation) gives the gradients of
+    torch.relu(out): the backward does not read the forward output."""
+    f, d, proj, grid = _tiny_case(dtype)
+    dev = device_for(backend)
+
+    def grads(inplace):
+        fl = f.to(dev).requires_grad_(wrt == "both")
+        dl = d.to(dev).requires_grad_(True)
+        out = frustum_to_voxel(fl, proj.to(dev), (9.0, 11.0), (2.0, 5.0), grid, density=dl,
+                               backend=backend)
+        out = out.relu_() if inplace else torch.relu(out)
+        assert (out > 0).any() and (out == 0).any()
+        return torch.autograd.grad((out * out).sum(), [x for x in (fl, dl) if x.requires_grad])
+
+    for a, b in zip(grads(True), grads(False)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def _sech2(x: float) -> float:
+    e = math.exp(-2.0 * abs(x))
+    return 4.0 * e / (1.0 + e) ** 2
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+@pytest.mark.parametrize("dtype, xs, tol", [
+    (torch.float32, (7.5, -7.5, 3.0, 0.4), 2e-5),
+    (torch.float64, (13.0, -13.0, 20.0, 0.4), 1e-12),
+], ids=["f32", "f64"])
+def test_saturated_gate_gradient_is_exact_sech2(backend, dtype, xs, tol):
+    """The density gradient uses sech^2(x) = 4 e / (1 + e)^2 (e = exp(-2|x|)), not
+    1 - tanh(x)^2 of a rounded tanh, which cancels as the gate saturates (float32
+    x = 7.5: relative error 0.12 with the fast tanh, 0.026 with torch's)."""
+    dev = device_for(backend)
+    proj = torch.tensor([[[10.0, 0, 5.0, 0], [0, 10.0, 4.0, 0], [0, 0, 1, 0]]], dtype=dtype)
+    grid = VoxelGrid(x=(3.2, 3.4), y=(-0.07, 0.13), z=(-0.08, 0.12), voxel_size=0.2)  # one voxel
+    for x in xs:
+        f = torch.ones(1, 1, 4, 5, 6, dtype=dtype, device=dev, requires_grad=True)
+        d = torch.full((1, 1, 4, 5, 6), x, dtype=dtype, device=dev, requires_grad=True)
+        out = frustum_to_voxel(f, proj.to(dev), (9.0, 11.0), (2.0, 5.0), grid, density=d,
+                               backend=backend)
+        gf, gd = torch.autograd.grad(out.sum(), [f, d])
+        # sum_k w_k sech^2 over sum_k w_k tanh: the weights cancel, sech^2 / tanh is left
+        got = gd.sum().item() / gf.sum().item() * math.tanh(x)
+        assert abs(got - _sech2(x)) <= tol * _sech2(x), (x, got, _sech2(x))
+
+
+@needs_cpp
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("points", [False, True], ids=["frustum_to_voxel", "sample_frustum"])
+def test_cpp_exception_in_a_task_raises_in_python(threads, points):
+    """A failure inside the kernels' parallel region (here a std::bad_alloc from the
+    test hook, as a failed buffer allocation) surfaces as a Python exception on the
+    calling thread, in the forward and in the backward; the next call works."""
+    from mononerd.ops import _ext
+
+    f, d = volumes(B=1, C=4, D=10)
+    proj = make_proj(1)
+    pts = torch.randn(1, 500, 3) + torch.tensor([0.0, 0.0, 5.0])
+
+    def run(a, b):
+        if points:
+            return sample_frustum(a, pts, proj, IMG, DEPTH, backend="cpp")
+        return frustum_to_voxel(a, proj, IMG, DEPTH, GRID, density=b, backend="cpp")
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    hook = _ext.ext().frustum_sampling_fail_task
+    try:
+        fl, dl = f.clone().requires_grad_(True), d.clone().requires_grad_(True)
+        want = run(fl, dl)
+        gwant = torch.autograd.grad(want.sum(), [fl] if points else [fl, dl])
+        hook(0)
+        with pytest.raises(MemoryError):
+            run(fl, dl)
+        hook(-1)
+        out = run(fl, dl)
+        hook(0)
+        with pytest.raises(MemoryError):
+            torch.autograd.grad(out.sum(), [fl] if points else [fl, dl])
+        hook(-1)
+        torch.testing.assert_close(run(fl, dl), want, rtol=0, atol=0)
+        got = torch.autograd.grad(run(fl, dl).sum(), [fl] if points else [fl, dl])
+        for a, b in zip(got, gwant):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    finally:
+        hook(-1)
+        torch.set_num_threads(old)
+
+
+@needs_cpp
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("cl", [False, True], ids=["ncdhw", "channels_last"])
+def test_cpp_kernels_flush_subnormals(threads, cl):
+    """The kernels run with FTZ/DAZ (common/parallel.h), on one thread or several:
+    subnormal features give exactly 0, where the reference gives ~1e-39; the caller's
+    floating-point mode is restored afterwards."""
+    f, d = volumes(B=1, C=4, cl=cl)
+    f = (f.sign() * 1e-39).requires_grad_(True)  # subnormal in float32
+    d = (d.abs() + 1.0).requires_grad_(True)
+    proj = make_proj(1)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        ref = frustum_to_voxel(f, proj, IMG, DEPTH, GRID, density=d, backend="torch")
+        out = frustum_to_voxel(f, proj, IMG, DEPTH, GRID, density=d, backend="cpp")
+        (gd,) = torch.autograd.grad(out.sum(), [d])
+    finally:
+        torch.set_num_threads(old)
+    assert (ref != 0).any()
+    assert torch.all(out == 0) and torch.all(gd == 0)
+    tiny = torch.tensor([1e-39])
+    assert (tiny * 1.0).item() != 0.0  # not flushed outside the kernels

@@ -24,15 +24,18 @@ def _interpret() -> bool:
 
 
 @triton.jit
-def _tanh_f64(x):
-    """tanh in float64: an odd Taylor polynomial near 0, (1 - e) / (1 + e) elsewhere."""
+def _tanh_sech2_f64(x):
+    """tanh(x) and its derivative sech^2(x) in float64. With e = exp(-2|x|): tanh is an
+    odd Taylor polynomial near 0, (1 - e) / (1 + e) elsewhere; sech^2 = 4 e / (1 + e)^2,
+    accurate where the gate saturates (1 - tanh^2 of a rounded tanh cancels there)."""
     ax = tl.abs(x)
     x2 = x * x
     small = x * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))))
     e = tl.exp(-2.0 * ax)
     big = (1.0 - e) / (1.0 + e)
     big = tl.where(x < 0, -big, big)
-    return tl.where(ax < 0.03, small, big)
+    q = 1.0 + e
+    return tl.where(ax < 0.03, small, big), 4.0 * e / (q * q)
 
 
 @triton.jit
@@ -99,7 +102,8 @@ def _gate(den_ptr, b, ok, d0, h0, w0, td, th, tw, D, H, W, ds0, ds2, ds3, ds4, d
         v = tl.load(den_ptr + b.to(tl.int64) * ds0 + dd * ds2 + hh * ds3 + ww * ds4, mask=inb,
                     other=0.0)
         sd += wk.to(dtype) * v
-    return _tanh_f64(sd.to(tl.float64)).to(dtype)
+    gate, dgate = _tanh_sech2_f64(sd.to(tl.float64))
+    return gate.to(dtype), dgate.to(dtype)
 
 
 @triton.jit
@@ -107,7 +111,8 @@ def _item_block(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, N_ITEMS, NX, N
                 ds0, ds2, ds3, ds4, ps0, ps1, ps2, POINTS: tl.constexpr, GATED: tl.constexpr,
                 BLOCK: tl.constexpr):
     """This program's items (voxels or points) of batch item b: sampling coordinates,
-    density gate (1 when not gated) and voxel indices, shared by both kernels."""
+    density gate and its derivative (1 and 0 when not gated) and voxel indices, shared
+    by both kernels."""
     pid = tl.program_id(0)
     b = tl.program_id(1)
     offs = pid * BLOCK + tl.arange(0, BLOCK)
@@ -116,13 +121,15 @@ def _item_block(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, N_ITEMS, NX, N
                                          ps0, ps1, ps2, D, H, W, POINTS)
     dtype = feat_ptr.dtype.element_ty
     if GATED:
-        gate = _gate(den_ptr, b, ok, d0, h0, w0, td, th, tw, D, H, W, ds0, ds2, ds3, ds4, dtype)
+        gate, dgate = _gate(den_ptr, b, ok, d0, h0, w0, td, th, tw, D, H, W, ds0, ds2, ds3, ds4,
+                            dtype)
     else:
         gate = tl.full([BLOCK], 1.0, dtype)
+        dgate = tl.zeros([BLOCK], dtype)
     ix = (offs % NX).to(tl.int64)
     iy = ((offs // NX) % NY).to(tl.int64)
     iz = (offs // (NX * NY)).to(tl.int64)
-    return b, offs, valid, ok, d0, h0, w0, td, th, tw, gate, ix, iy, iz
+    return b, offs, valid, ok, d0, h0, w0, td, th, tw, gate, dgate, ix, iy, iz
 
 
 @triton.jit
@@ -132,7 +139,7 @@ def _fs_fwd_kernel(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, out_ptr,
                    os0, os1, os2, os3, os4,
                    POINTS: tl.constexpr, GATED: tl.constexpr, BLOCK: tl.constexpr,
                    BC: tl.constexpr, NCB: tl.constexpr):
-    (b, offs, valid, ok, d0, h0, w0, td, th, tw, gate, ix, iy, iz) = _item_block(
+    (b, offs, valid, ok, d0, h0, w0, td, th, tw, gate, dgate, ix, iy, iz) = _item_block(
         feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, N_ITEMS, NX, NY, D, H, W,
         ds0, ds2, ds3, ds4, ps0, ps1, ps2, POINTS, GATED, BLOCK)
     dtype = feat_ptr.dtype.element_ty
@@ -161,7 +168,7 @@ def _fs_bwd_kernel(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, g_ptr, gf_p
                    POINTS: tl.constexpr, GATED: tl.constexpr, NEED_F: tl.constexpr,
                    NEED_D: tl.constexpr, BLOCK: tl.constexpr, BC: tl.constexpr,
                    NCB: tl.constexpr):
-    (b, offs, valid, ok, d0, h0, w0, td, th, tw, gate, ix, iy, iz) = _item_block(
+    (b, offs, valid, ok, d0, h0, w0, td, th, tw, gate, dgate, ix, iy, iz) = _item_block(
         feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, N_ITEMS, NX, NY, D, H, W,
         ds0, ds2, ds3, ds4, ps0, ps1, ps2, POINTS, GATED, BLOCK)
     dtype = feat_ptr.dtype.element_ty
@@ -190,7 +197,7 @@ def _fs_bwd_kernel(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, g_ptr, gf_p
                 tl.atomic_add(gf_ptr + off[:, None] + cc[None, :].to(tl.int64) * qs1,
                               wk.to(dtype)[:, None] * gv, mask=inb[:, None] & cm[None, :])
     if NEED_D:
-        coef = dot * (1.0 - gate * gate)
+        coef = dot * dgate
         for k in tl.static_range(8):
             inb, dd, hh, ww, wk = _corner(k, ok, d0, h0, w0, td, th, tw, D, H, W)
             off = b.to(tl.int64) * es0 + dd * es2 + hh * es3 + ww * es4
