@@ -84,6 +84,9 @@ from mononerd.ops._checks import check_dims, check_tensor
 
 _OP_V = "frustum_to_voxel"
 _OP_S = "sample_frustum"
+# Most voxels a VoxelGrid may have (per axis and in all): the kernels index the items
+# of one batch item with 32-bit integers (the Triton program offsets).
+MAX_VOXELS = 2**31 - 1
 
 
 # --------------------------------------------------------------------------- the voxel grid
@@ -114,6 +117,8 @@ class VoxelGrid:
     grid of MonoNeRD (pseudo-LiDAR frame: x forward, y left, z up) is
     ``VoxelGrid(x=(2, 59.6), y=(-30.4, 30.4), z=(-3, 1), voxel_size=(0.2, 0.2, 0.2))``,
     288 x 304 x 20 voxels. ``voxel_size`` may also be one number for cubic voxels.
+    Every extent ``x1 - x0`` and voxel centre must be finite, and the grid may have at
+    most ``MAX_VOXELS`` = 2**31 - 1 voxels (ValueError otherwise).
     """
 
     x: tuple[float, float]
@@ -132,14 +137,31 @@ class VoxelGrid:
         if not all(math.isfinite(v) and v > 0 for v in vs):
             raise ValueError(f"VoxelGrid: voxel_size must be > 0 and finite, got {vs}")
         object.__setattr__(self, "voxel_size", vs)
+        total = 1
         for name, size in zip(("x", "y", "z"), vs):
             lo, hi = _pair(name, getattr(self, name))
             object.__setattr__(self, name, (lo, hi))
-            n = round((hi - lo) / size)
+            if not math.isfinite(hi - lo):
+                raise ValueError(f"VoxelGrid: {name} = ({lo}, {hi}) has an extent "
+                                 f"{name}1 - {name}0 that overflows; it must be finite")
+            count = (hi - lo) / size  # inf for a tiny (e.g. subnormal) voxel size
+            if not count <= MAX_VOXELS:
+                raise ValueError(f"VoxelGrid: {name} = ({lo}, {hi}) with voxel size {size} "
+                                 f"gives {count:.4g} voxels along {name}; at most "
+                                 f"{MAX_VOXELS} (2**31 - 1) are supported")
+            n = round(count)
             if n < 1:
                 raise ValueError(f"VoxelGrid: {name} = ({lo}, {hi}) with voxel size {size} "
                                  f"gives an empty grid ({n} voxels); need {name}1 - {name}0 "
                                  f">= voxel size / 2")
+            if not (math.isfinite(lo + 0.5 * size) and math.isfinite(lo + (n - 0.5) * size)):
+                raise ValueError(f"VoxelGrid: {name} = ({lo}, {hi}) with voxel size {size} "
+                                 f"has voxel centres that overflow; they must be finite")
+            total *= n
+        if total > MAX_VOXELS:
+            nz, ny, nx = self.shape
+            raise ValueError(f"VoxelGrid: {nx} x {ny} x {nz} = {total} voxels (x, y, z); at "
+                             f"most {MAX_VOXELS} (2**31 - 1) are supported")
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -436,6 +458,11 @@ def _check_common(op: str, image_size: object, depth_range: object, backend: str
     if z_first == z_last:
         raise ValueError(f"{op}: depth_range (z_first, z_last) must have z_first != z_last, "
                          f"got {depth_range!r}")
+    span = z_last - z_first
+    if not (math.isfinite(span) and math.isfinite(2.0 / span)):
+        raise ValueError(f"{op}: depth_range (z_first, z_last) must have a finite difference "
+                         f"z_last - z_first with a finite reciprocal (about 1e-308 < "
+                         f"|z_last - z_first| < 1.8e308), got {depth_range!r}")
     resolved = _ext.resolve_backend(backend, device, op)
     return (h_img, w_img), (z_first, z_last), resolved
 

@@ -802,3 +802,42 @@ def test_cpp_kernels_flush_subnormals(threads, cl):
     assert torch.all(out == 0) and torch.all(gd == 0)
     tiny = torch.tensor([1e-39])
     assert (tiny * 1.0).item() != 0.0  # not flushed outside the kernels
+
+
+# --------------------------------------------------------------------------- overflowing arguments
+
+
+@pytest.mark.parametrize("kw, word", [
+    (dict(x=(0, 1), y=(0, 1), z=(0, 1), voxel_size=1e-320), "at most 2147483647"),
+    (dict(x=(-1e308, 1e308), y=(0, 1), z=(0, 1), voxel_size=0.5), "x1 - x0 that overflows"),
+    (dict(x=(0, 1), y=(0, 1), z=(-1e308, 1e308), voxel_size=0.5), "z1 - z0 that overflows"),
+    (dict(x=(0, 3e9), y=(0, 1), z=(0, 1), voxel_size=1.0), "along x; at most 2147483647"),
+    (dict(x=(0, 1e6), y=(0, 1e6), z=(0, 1e6), voxel_size=1.0), r"1000000 x 1000000 x 1000000 = "
+                                                                r"1000000000000000000 voxels"),
+    (dict(x=(1.5e308, 1.7e308), y=(0, 1), z=(0, 1), voxel_size=1e308), "centres that overflow"),
+])
+def test_voxel_grid_rejects_overflowing_sizes(kw, word):
+    """Sizes that overflow are a ValueError naming the argument and the accepted range
+    (they raised OverflowError, or were accepted and failed later in torch)."""
+    with pytest.raises(ValueError, match=word):
+        VoxelGrid(**kw)
+
+
+def test_voxel_grid_largest_accepted():
+    assert VoxelGrid(x=(0, 2**31 - 1), y=(0, 1), z=(0, 1), voxel_size=1.0).shape == \
+        (1, 1, 2**31 - 1)
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+@pytest.mark.parametrize("depth", [(-1e308, 1e308), (0.0, 1e-320), (1e308, -1e308)])
+def test_depth_range_with_overflowing_span(backend, depth):
+    """z_last - z_first (or its reciprocal) overflowing is a ValueError on every
+    backend, from both ops (cpp raised without the op's name, torch/triton returned)."""
+    dev = device_for(backend)
+    f, d, proj, grid = _tiny_case(torch.float32)
+    f, d, proj = f.to(dev), d.to(dev), proj.to(dev)
+    with pytest.raises(ValueError, match=r"frustum_to_voxel: depth_range .*finite difference"):
+        frustum_to_voxel(f, proj, (9.0, 11.0), depth, grid, density=d, backend=backend)
+    pts = torch.zeros(1, 3, 3, device=dev)
+    with pytest.raises(ValueError, match=r"sample_frustum: depth_range .*finite difference"):
+        sample_frustum(f, pts, proj, (9.0, 11.0), depth, backend=backend)
