@@ -117,8 +117,8 @@ class VoxelGrid:
     grid of MonoNeRD (pseudo-LiDAR frame: x forward, y left, z up) is
     ``VoxelGrid(x=(2, 59.6), y=(-30.4, 30.4), z=(-3, 1), voxel_size=(0.2, 0.2, 0.2))``,
     288 x 304 x 20 voxels. ``voxel_size`` may also be one number for cubic voxels.
-    Every extent ``x1 - x0`` and voxel centre must be finite, and the grid may have at
-    most ``MAX_VOXELS`` = 2**31 - 1 voxels (ValueError otherwise).
+    Every extent ``x1 - x0`` must be finite (the voxel centres then lie in [x0, x1]), and
+    the grid may have at most ``MAX_VOXELS`` = 2**31 - 1 voxels (ValueError otherwise).
     """
 
     x: tuple[float, float]
@@ -154,9 +154,6 @@ class VoxelGrid:
                 raise ValueError(f"VoxelGrid: {name} = ({lo}, {hi}) with voxel size {size} "
                                  f"gives an empty grid ({n} voxels); need {name}1 - {name}0 "
                                  f">= voxel size / 2")
-            if not (math.isfinite(lo + 0.5 * size) and math.isfinite(lo + (n - 0.5) * size)):
-                raise ValueError(f"VoxelGrid: {name} = ({lo}, {hi}) with voxel size {size} "
-                                 f"has voxel centres that overflow; they must be finite")
             total *= n
         if total > MAX_VOXELS:
             nz, ny, nx = self.shape

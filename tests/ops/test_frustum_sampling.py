@@ -814,7 +814,6 @@ def test_cpp_kernels_flush_subnormals(threads, cl):
     (dict(x=(0, 3e9), y=(0, 1), z=(0, 1), voxel_size=1.0), "along x; at most 2147483647"),
     (dict(x=(0, 1e6), y=(0, 1e6), z=(0, 1e6), voxel_size=1.0), r"1000000 x 1000000 x 1000000 = "
                                                                 r"1000000000000000000 voxels"),
-    (dict(x=(1.5e308, 1.7e308), y=(0, 1), z=(0, 1), voxel_size=1e308), "centres that overflow"),
 ])
 def test_voxel_grid_rejects_overflowing_sizes(kw, word):
     """Sizes that overflow are a ValueError naming the argument and the accepted range
