@@ -36,6 +36,15 @@ def test_frustum_to_voxel_forward_backward(benchmark, column):
     benchmark(run_voxel, inp, backend, g)
 
 
+@pytest.mark.parametrize("column", list(VOXEL_COLUMNS))
+def test_frustum_to_voxel_forward_backward_sum(benchmark, column):
+    """The loss out.sum(): a broadcast (stride-0) upstream gradient."""
+    backend, layout = VOXEL_COLUMNS[column]
+    inp = make_inputs(**KITTI, layout=layout, requires_grad=True)
+    benchmark.group = "frustum_to_voxel forward+backward, out.sum()"
+    benchmark(run_voxel, inp, backend, "sum")
+
+
 @pytest.mark.parametrize("backend", ["cpp", "torch"])
 @pytest.mark.parametrize("backward", [False, True], ids=["forward", "forward+backward"])
 def test_sample_frustum_sdf(benchmark, backend, backward):

@@ -770,18 +770,17 @@ struct BwdTile {
   std::vector<T> dv;                           // [cap][8]: sum_c G_c F_c[corner k]
   std::vector<unsigned char> mask, slab_mask;  // in-bounds corners; those also in the slab
   std::vector<T> gbuf;                         // [cap][C]: G of the items, channels-last
-  int64_t nrun = 0;                            // runs of items with consecutive G offsets
+  int64_t nrun = 0;                            // runs of items along G's x axis
   std::vector<int64_t> run_start, run_len;
   int64_t ngroup = 0;                          // groups of items with the same corners
   std::vector<int64_t> group_start;            // [ngroup + 1]
 
-  // gbuf_channels: C for the vector-over-C pass, 0 for the channel pass.
-  BwdTile(int64_t c, int64_t gbuf_channels) : cap(c) {
+  BwdTile(int64_t c, int64_t channels) : cap(c) {
     const size_t s = static_cast<size_t>(c);
     fb.resize(s), gfb.resize(s), gdb.resize(s), goff.resize(s), cell.resize(s);
     w.resize(8 * s), gate.resize(s), dgate.resize(s), dot.resize(s), dv.resize(8 * s);
     mask.resize(s), slab_mask.resize(s);
-    gbuf.resize(s * static_cast<size_t>(gbuf_channels));
+    gbuf.resize(s * static_cast<size_t>(channels));
     run_start.resize(s), run_len.resize(s), group_start.resize(s + 1);
   }
 
@@ -797,14 +796,13 @@ struct BwdTile {
     group_start[static_cast<size_t>(ngroup)] = n;
   }
 
-  // Split the items into runs whose G offsets follow each other with unit stride:
-  // one grid-row segment each (single items unless `unit`, G having unit stride
-  // along x).
-  void find_runs(bool unit) {
+  // Split the items into runs whose G offsets follow each other by `step` (G's
+  // stride along x): one grid-row segment (or a stretch of points) each.
+  void find_runs(int64_t step) {
     nrun = 0;
     for (int64_t i = 0; i < n;) {
       int64_t j = i + 1;
-      while (unit && j < n && goff[static_cast<size_t>(j)] == goff[static_cast<size_t>(j - 1)] + 1)
+      while (j < n && goff[static_cast<size_t>(j)] == goff[static_cast<size_t>(j - 1)] + step)
         ++j;
       run_start[static_cast<size_t>(nrun)] = i;
       run_len[static_cast<size_t>(nrun++)] = j - i;
@@ -819,8 +817,7 @@ struct BwdWork {
   BwdTile<T> tile;
   RowBuffer rows;
   std::vector<T> gv;  // [C]
-  BwdWork(int64_t cap, int64_t nx, int64_t C, int64_t gbuf_channels)
-      : tile(cap, gbuf_channels), rows(nx), gv(static_cast<size_t>(C)) {}
+  BwdWork(int64_t cap, int64_t nx, int64_t C) : tile(cap, C), rows(nx), gv(static_cast<size_t>(C)) {}
 };
 
 template <typename T>
@@ -830,11 +827,11 @@ struct Backward {
   const Args<T>& a;
   const Grads<T>& gr;
   CornerOffsets cof, cog, cod;
-  // How the feature gradient is scattered. Unit channel stride (or C = 1): item by
-  // item, a vector loop over C per corner, from G gathered into gbuf [n][C]
-  // (vector_pass). Channel-strided (dense NCDHW), or no feature gradient: channel by
-  // channel over the tile (channel_pass), so that no temporary beyond the tile's
-  // lists is needed.
+  // How the feature gradient is scattered (both read G from gbuf [n][C], gathered
+  // once per tile). Unit channel stride (or C = 1): item by item, a vector loop over
+  // C per corner (vector_pass). Channel-strided (dense NCDHW), or no feature
+  // gradient: channel by channel over the tile (channel_pass), so that no
+  // temporary beyond the tile's lists is needed.
   bool vector_c = false;
 
   Backward(const Args<T>& args, const Grads<T>& grads)
@@ -846,7 +843,6 @@ struct Backward {
         cod(grads.gden ? grads.gden->stride[2] : 0, grads.gden ? grads.gden->stride[3] : 0,
             grads.gden ? grads.gden->stride[4] : 0),
         vector_c(grads.gfeat && (args.C == 1 || grads.gfeat->stride[1] == 1)) {}
-  int64_t gbuf_channels() const { return vector_c ? a.C : 0; }
 
   // Append an item if it has a corner in [lo, hi).
   inline void add(BwdTile<T>& t, int64_t b, const Corners& s, int64_t goff, int64_t lo,
@@ -874,11 +870,11 @@ struct Backward {
     t.goff[i] = goff;
   }
 
-  // G of the tile's items into gbuf [n][C] (vector_c path): a row copy per item
-  // with unit channel stride, a fill with channel stride 0 (G broadcast over the
-  // channels, e.g. the gradient of a sum); channel-strided G with unit stride along
-  // x is transposed run by run (prefetched first: many misses in flight), any other
-  // layout is read element by element.
+  // G of the tile's items into gbuf [n][C]: a row copy per item with unit channel
+  // stride, a fill with channel stride 0 (G broadcast over the channels, e.g. the
+  // gradient of a sum); otherwise run by run along G's x axis (prefetched first:
+  // many misses in flight), transposed in 8 x 8 blocks where that axis has unit
+  // stride (dense NCDHW), element by element for any other stride (sliced, 0).
   void gather_g(BwdTile<T>& t) const {
     const int64_t C = a.C, n = t.n;
     const int64_t gsc = gr.g.stride[1];
@@ -895,21 +891,21 @@ struct Backward {
         std::fill(gb + i * C, gb + (i + 1) * C, gr.g.data[t.goff[static_cast<size_t>(i)]]);
       return;
     }
-    if (gr.g.stride[4] != 1) {
-      for (int64_t c = 0; c < C; ++c) {
-        const T* gp = gr.g.data + c * gsc;
-        for (int64_t i = 0; i < n; ++i) gb[i * C + c] = gp[t.goff[static_cast<size_t>(i)]];
-      }
-      return;
-    }
-    t.find_runs(true);
+    const int64_t gx = gr.g.stride[4];
+    t.find_runs(gx);
     for (int64_t c = 0; c < C; ++c)
       for (int64_t r = 0; r < t.nrun; ++r)
         prefetch_run(gr.g.data + c * gsc + t.goff[static_cast<size_t>(t.run_start[static_cast<size_t>(r)])],
-                     t.run_len[static_cast<size_t>(r)]);
+                     (t.run_len[static_cast<size_t>(r)] - 1) * gx + 1);
     for (int64_t r = 0; r < t.nrun; ++r) {
       const int64_t i0 = t.run_start[static_cast<size_t>(r)], len = t.run_len[static_cast<size_t>(r)];
-      transpose(gr.g.data + t.goff[static_cast<size_t>(i0)], gsc, gb + i0 * C, C, C, len);
+      const T* src = gr.g.data + t.goff[static_cast<size_t>(i0)];
+      if (gx == 1) {
+        transpose(src, gsc, gb + i0 * C, C, C, len);
+      } else {
+        for (int64_t j = 0; j < len; ++j)
+          for (int64_t c = 0; c < C; ++c) gb[(i0 + j) * C + c] = src[c * gsc + j * gx];
+      }
     }
   }
 
@@ -960,32 +956,25 @@ struct Backward {
     }
   }
 
-  // Channel by channel over the tile (any layout of G and of the features). Per
-  // group of items with the same corners and per channel c: kDot loads the 8
+  // Channel by channel over the tile (any layout of the features; G from gbuf).
+  // Per group of items with the same corners and per channel c: kDot loads the 8
   // feature values F_c[corner k] once and adds G_c F_c[corner k] to each item's
   // dv (then dot_i = sum_k w_k dv_ik); kScatter sums the items' terms
   // w_k G_c gate into one read-modify-write per corner of dF_c. The tile's weights
   // and bases serve every channel, and one channel's targets are the few lines of
-  // its planes around the tile's corners. G's runs kAhead channels on are
-  // prefetched meanwhile.
+  // its planes around the tile's corners.
   template <bool kDot, bool kScatter>
   void channel_pass(BwdTile<T>& t) const {
-    constexpr int64_t kAhead = 2;
-    const int64_t C = a.C, n = t.n, gsc = gr.g.stride[1], fsc = a.feat.stride[1];
+    const int64_t C = a.C, n = t.n, fsc = a.feat.stride[1];
     const int64_t* oF = cof.o;
     const int64_t* oG = cog.o;
     T* dv = t.dv.data();
     if (kDot) std::fill(dv, dv + 8 * n, T(0));
     t.find_groups();
-    t.find_runs(gr.g.stride[4] == 1);
+    const T* gb = t.gbuf.data();
     for (int64_t c = 0; c < C; ++c) {
-      const T* Gc = gr.g.data + c * gsc;
       const T* Fc = a.feat.data + c * fsc;
       T* dF = kScatter ? gr.gfeat->data + c * gr.gfeat->stride[1] : nullptr;
-      if (gsc != 0 && c + kAhead < C)
-        for (int64_t r = 0; r < t.nrun; ++r)
-          prefetch_run(Gc + kAhead * gsc + t.goff[static_cast<size_t>(t.run_start[static_cast<size_t>(r)])],
-                       t.run_len[static_cast<size_t>(r)]);
       for (int64_t gi = 0; gi < t.ngroup; ++gi) {
         const int64_t i0 = t.group_start[static_cast<size_t>(gi)];
         const int64_t i1 = t.group_start[static_cast<size_t>(gi) + 1];
@@ -1002,7 +991,7 @@ struct Backward {
         }
         V8 acc = {};  // a register: no round trip through the stack per group
         for (int64_t i = i0; i < i1; ++i) {
-          const T gval = Gc[t.goff[static_cast<size_t>(i)]];
+          const T gval = gb[i * C + c];
           if (kDot) {
             V8 d;
             std::memcpy(&d, dv + 8 * i, sizeof(V8));
@@ -1059,8 +1048,8 @@ struct Backward {
     else
       std::fill(t.gate.begin(), t.gate.begin() + t.n, T(1));
     const bool need_f = gr.gfeat.has_value(), need_d = gr.gden.has_value();
+    gather_g(t);
     if (vector_c) {  // implies need_f
-      gather_g(t);
       if (need_d)
         vector_pass<true, true>(t, wk.gv.data());
       else
@@ -1174,7 +1163,7 @@ void backward_impl(const Args<T>& a, const Grads<T>& grads, int num_threads) {
   const int64_t nx = a.pts ? 1 : a.NX;
   // Each slab is one task writing only its own planes: any schedule gives the same bits.
   parallel_for_dynamic(
-      slabs, num_threads, [&] { return BwdWork<T>(cap, nx, a.C, bw.gbuf_channels()); },
+      slabs, num_threads, [&] { return BwdWork<T>(cap, nx, a.C); },
       [&](int64_t s, BwdWork<T>& wk) {
         maybe_fail(s);
         run(s, wk);

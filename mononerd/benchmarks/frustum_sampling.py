@@ -15,7 +15,7 @@ view (LiDAR-like), forward and forward+backward.
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Callable, Optional, Union
 
 import torch
 
@@ -70,12 +70,16 @@ def make_inputs(B: int, C: int, D: int, H: int, W: int, voxel, points: int, *,
                 grid=grid, depth=depth_range(D))
 
 
-def run_voxel(inp: dict, backend: str, g: Optional[torch.Tensor]):
-    """frustum_to_voxel with the density gate; with g: also the input gradients."""
+def run_voxel(inp: dict, backend: str, g: Optional[Union[torch.Tensor, str]]):
+    """frustum_to_voxel with the density gate; with g: also the input gradients, for
+    the upstream gradient g, or g = "sum" for the loss out.sum() (a broadcast,
+    stride-0 upstream gradient)."""
     out = frustum_to_voxel(inp["features"], inp["proj"], IMAGE, inp["depth"], inp["grid"],
                            density=inp["density"], backend=backend)
     if g is None:
         return out
+    if isinstance(g, str):
+        return torch.autograd.grad(out.sum(), [inp["features"], inp["density"]])
     return torch.autograd.grad(out, [inp["features"], inp["density"]], g)
 
 
@@ -137,13 +141,15 @@ def rows(quick: bool = False) -> list[Row]:
     copy_gbs = copy_bandwidth() / 1e9
     nbytes = voxel_nbytes(size, B * C * nz * ny * nx)
     out: list[Row] = []
-    for metric, bw in (("forward", False), ("forward+backward", True)):
+    for metric, bw in (("forward", False), ("forward+backward", True),
+                       ("forward+backward, out.sum()", "sum")):
         times: dict[str, Optional[float]] = {}
         for k, (backend, _) in VOXEL_COLUMNS.items():
             r = ref_repeat if backend == "torch" else repeat
             if bw:
-                times[k] = timeit(lambda k=k, backend=backend:
-                                  run_voxel(grads[k], backend, gouts[k]), repeat=r) * 1e3
+                g = gouts[k] if bw is True else "sum"
+                times[k] = timeit(lambda k=k, backend=backend, g=g:
+                                  run_voxel(grads[k], backend, g), repeat=r) * 1e3
             else:
                 with torch.no_grad():
                     times[k] = timeit(lambda k=k, backend=backend:
@@ -155,8 +161,10 @@ def rows(quick: bool = False) -> list[Row]:
         vals["reference/cpp channels-last"] = times["reference"] / times["cpp channels-last"]
         vals["floor % (cpp)"] = 100 * floor_ms / times["cpp"]
         vals["floor % (cpp channels-last)"] = 100 * floor_ms / times["cpp channels-last"]
-        out.append(Row("frustum_to_voxel", case, metric, vals, "ms",
-                       f"floor: {moved / 1e6:.0f} MB at {copy_gbs:.1f} GB/s = {floor_ms:.0f} ms"))
+        note = f"floor: {moved / 1e6:.0f} MB at {copy_gbs:.1f} GB/s = {floor_ms:.0f} ms"
+        if bw == "sum":
+            note += "; upstream gradient broadcast (stride 0), not read as a dense array"
+        out.append(Row("frustum_to_voxel", case, metric, vals, "ms", note))
     out_mb = 4 * B * C * nz * ny * nx / 2**20
     grad_mb = 4 * B * (C + 1) * size["D"] * size["H"] * size["W"] / 2**20
     for metric, bw, note in (

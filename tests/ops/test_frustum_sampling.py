@@ -840,3 +840,64 @@ def test_depth_range_with_overflowing_span(backend, depth):
     pts = torch.zeros(1, 3, 3, device=dev)
     with pytest.raises(ValueError, match=r"sample_frustum: depth_range .*finite difference"):
         sample_frustum(f, pts, proj, (9.0, 11.0), depth, backend=backend)
+
+
+# ------------------------------------------------------------------ upstream gradient layouts
+
+
+def _grad_layouts(shape, gen, dtype):
+    """The same upstream gradient values in several layouts: dense, broadcast (stride
+    0: all of it, as out.sum() gives, or along the channels), transposed and sliced."""
+    dense = torch.randn(shape, generator=gen, dtype=dtype)
+    perm = (0, *range(2, len(shape)), 1)  # channels last, then permuted back
+    inv = (0, len(shape) - 1, *range(1, len(shape) - 1))
+    wide = torch.randn(*shape[:-1], 2 * shape[-1], generator=gen, dtype=dtype)
+    return {
+        "dense": dense,
+        "broadcast_all": torch.full((), 0.7, dtype=dtype).expand(shape),
+        "broadcast_c": dense[:, :1].expand(shape),
+        "transposed": dense.permute(perm).contiguous().permute(inv),
+        "sliced": wide[..., ::2],
+    }
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("cl", [False, True], ids=["ncdhw", "channels_last"])
+@pytest.mark.parametrize("points", [False, True], ids=["frustum_to_voxel", "sample_frustum"])
+def test_upstream_gradient_layouts(backend, dtype, cl, points):
+    """A broadcast, transposed or sliced upstream gradient gives the gradients of the
+    same values laid out densely (bitwise on cpp: the same arithmetic)."""
+    dev = device_for(backend)
+    f, d, proj, grid = _tiny_case(dtype)
+    if cl:
+        f = f.to(memory_format=torch.channels_last_3d)
+    f, d, proj = f.to(dev), d.to(dev), proj.to(dev)
+    gen = torch.Generator().manual_seed(4)
+    pts = (torch.randn(1, 40, 3, generator=gen, dtype=dtype) + torch.tensor(
+        [0.0, 0.0, 3.5], dtype=dtype)).to(dev)
+
+    def run(a, b):
+        if points:
+            return sample_frustum(a, pts, proj, (9.0, 11.0), (2.0, 5.0), backend=backend)
+        return frustum_to_voxel(a, proj, (9.0, 11.0), (2.0, 5.0), grid, density=b,
+                                backend=backend)
+
+    fl, dl = f.clone().requires_grad_(True), d.clone().requires_grad_(True)
+    wrt = [fl] if points else [fl, dl]
+    out = run(fl, dl)
+    layouts = _grad_layouts(tuple(out.shape), gen, dtype)
+    for name, g in layouts.items():
+        g = g.to(dev)
+        got = torch.autograd.grad(out, wrt, g, retain_graph=True)
+        want = torch.autograd.grad(out, wrt, g.contiguous(), retain_graph=True)
+        for a, b in zip(got, want):
+            if backend == "cpp":
+                torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+            else:
+                assert rel(a, b) <= 1e-6, name
+    # the gradient of out.sum() itself
+    got = torch.autograd.grad(out.sum(), wrt, retain_graph=True)
+    want = torch.autograd.grad(out, wrt, torch.ones_like(out))
+    for a, b in zip(got, want):
+        assert rel(a, b) <= 1e-6
