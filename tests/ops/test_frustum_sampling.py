@@ -861,6 +861,7 @@ def _grad_layouts(shape, gen, dtype):
     }
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter's numpy on masked lanes
 @pytest.mark.parametrize("backend", ALL_BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
 @pytest.mark.parametrize("cl", [False, True], ids=["ncdhw", "channels_last"])
