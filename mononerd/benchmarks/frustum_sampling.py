@@ -5,7 +5,10 @@ at the 20 x 304 x 288 voxel centres of the MonoNeRD KITTI grid (output
 [1, 32, 20, 304, 288]), with the real KITTI P2 of sequence 0000 cropped to 320 x 1248,
 float32. Columns: our C++ kernel on the default (NCDHW) layout and on channels-last-3d
 features, and the reference: the authors' way (build the [B, Z, Y, X, 3] grid, call
-F.grid_sample for the features and for the density, tanh, multiply). ``floor %`` is
+F.grid_sample for the features and for the density, tanh, multiply). Rows: forward,
+forward+backward for a random dense upstream gradient, and forward+backward of the
+loss ``out.sum()`` (a broadcast, stride-0 upstream gradient, as a loss that sums the
+voxels gives). ``floor %`` is
 the time the bytes this op must move once (output + inputs, and the same again for the
 gradients) take at the copy bandwidth measured just before, as a share of cpp's time.
 
