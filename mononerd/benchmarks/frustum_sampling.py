@@ -23,11 +23,13 @@ from typing import Callable, Optional, Union
 import torch
 
 from mononerd.benchmarks import Row, copy_bandwidth, peak_in_subprocess, timeit
+from mononerd.data.kitti_format import KITTI_P2
 from mononerd.ops import VoxelGrid, frustum_to_voxel, sample_frustum
 
-# KITTI P2, sequence 0000 (fx = fy, cx, cy, and the baseline terms tx, ty, tz); the
-# bottom 320 of 375 rows are kept, so v shifts by -55 (row 1 of P loses 55 x row 2).
-FX, CX, CY, TX, TY, TZ = 721.5377, 609.5593, 172.854, 44.85728, 0.2163791, 0.002745884
+# KITTI's P2 (fx = fy, cx, cy, and the baseline terms tx, ty, tz); the bottom 320 of
+# 375 rows are kept, so v shifts by -55 (row 1 of P loses 55 x row 2).
+FX, CX, CY = (float(v) for v in KITTI_P2[[0, 0, 1], [0, 2, 2]])
+TX, TY, TZ = (float(v) for v in KITTI_P2[:, 3])
 CROP = 55
 IMAGE = (320, 1248)
 

@@ -39,15 +39,16 @@ one pass and compute the coordinates in float64 (the samples in the input dtype)
 Layouts: inputs may have any strides. The fastest is channels-last-3d
 (``features.to(memory_format=torch.channels_last_3d)``): every trilinear corner is
 then C contiguous values, so the gather, the gated store and the backward scatter
-are vector loops over C (1.5-2x faster than NCDHW at the KITTI size, see the README
-table; the NCDHW backward runs channel by channel over tiles of items instead).
+are vector loops over C (faster than NCDHW at the KITTI size: see the README table for
+the measured ratios; the NCDHW backward runs channel by channel over tiles of items
+instead).
 ``frustum_to_voxel`` returns its output in the memory format of ``features``
 (channels-last-3d in, channels-last-3d out; ``sample_frustum`` returns a contiguous
 [B, C, N]), and the input gradients come back in the memory format of the inputs.
 Memory, for either layout: the forward allocates its output and the backward the
-input gradients, plus small per-thread buffers for one tile of items (at the KITTI
-size about 2 MB in the forward, under 1 MB in the backward); no temporary of the size
-of the output or of the frustum.
+input gradients, plus small per-thread buffers for one tile of items (their size grows
+with C and the tile, not with the frustum or the grid); no temporary of the size of the
+output or of the frustum.
 
 Precision: the fused kernels compute the projection and the sampling coordinates
 in float64 and the weighted sums in the input dtype. In float32 they are therefore
