@@ -187,10 +187,10 @@ def default_cam_from_grid(dtype: torch.dtype = torch.float32,
                           device: Optional[torch.device] = None) -> Tensor:
     """The pseudo-LiDAR convention (x forward, y left, z up) as a [4, 4] transform:
     x_cam = -y, y_cam = -z, z_cam = x."""
-    return torch.tensor([[0.0, -1.0, 0.0, 0.0],
-                         [0.0, 0.0, -1.0, 0.0],
-                         [1.0, 0.0, 0.0, 0.0],
-                         [0.0, 0.0, 0.0, 1.0]], dtype=dtype, device=device)
+    m = torch.zeros((4, 4), dtype=dtype, device=device)  # filled on the device: no upload
+    m[0, 1] = m[1, 2] = -1.0
+    m[2, 0] = m[3, 3] = 1.0
+    return m
 
 
 # --------------------------------------------------------------------------- reference
@@ -409,8 +409,9 @@ def _compose(proj: Tensor, cam_from_grid: Optional[Tensor]) -> Tensor:
     P = proj.detach().to(torch.float64)
     B = P.shape[0]
     if cam_from_grid is None:
-        return torch.cat([P, torch.tensor([[[0.0, 0.0, 1.0, 0.0]]], dtype=torch.float64,
-                                          device=P.device).expand(B, 1, 4)], dim=1).contiguous()
+        depth_row = P.new_zeros((B, 1, 4))
+        depth_row[:, :, 2] = 1.0
+        return torch.cat([P, depth_row], dim=1).contiguous()
     M = cam_from_grid.detach().to(torch.float64).expand(B, 4, 4)
     top = P[:, :, :3] @ M[:, :3, :]
     top = top + torch.cat([torch.zeros_like(P[:, :, :3]), P[:, :, 3:]], dim=2)

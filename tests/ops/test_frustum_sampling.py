@@ -321,6 +321,46 @@ def test_triton_matches_reference(cl):
 
 @needs_triton
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter's numpy meets inf/NaN
+def test_triton_at_gpu_block_sizes_with_several_programs_and_tails(monkeypatch):
+    """The launch the GPU gets (64 items a program, channel blocks of 32), here in the
+    interpreter: 4 item programs with a tail of 8 items and 2 channel blocks with a tail
+    of 5 channels, forward and backward equal to the reference."""
+    from mononerd.ops.triton import frustum_sampling as tri
+
+    monkeypatch.setattr(tri, "_interpret", lambda: False)
+    dev = device_for("triton")
+    f, d = volumes(B=1, C=37, D=4, H=5, W=6)
+    f, d = f.to(dev), d.to(dev)
+    grid = VoxelGrid(x=(2.0, 7.0), y=(-2.5, 2.5), z=(-1.0, 1.0), voxel_size=(1.0, 0.5, 0.5))
+    assert math.prod(grid.shape) == 200 and tri._launch_shape(f, None, (1, 37, *grid.shape))[
+        5:] == (64, 32, 2)
+    proj = make_proj(1).to(dev)
+
+    def op(backend):
+        return lambda a, b: frustum_to_voxel(a, proj, (11.0, 21.0), (2.5, 6.5), grid, density=b,
+                                             backend=backend)
+
+    ref = op("torch")(f, d)
+    g = torch.randn_like(ref)
+    ref, gref = run_grads(op("torch"), [f, d], g)
+    out, gout = run_grads(op("triton"), [f, d], g)
+    assert rel(out, ref) <= 1e-5
+    assert all(rel(a, b) <= 1e-5 for a, b in zip(gout, gref))
+
+
+def test_triton_constants_are_uploaded_once():
+    pytest.importorskip("triton")
+    from mononerd.ops.triton import constant, device_guard
+
+    a = constant([1.0, 2.5], torch.float64, torch.device("cpu"))
+    assert a is constant((1, 2.5), torch.float64, "cpu") and a.tolist() == [1.0, 2.5]
+    assert constant([1.0, 2.0], torch.float64, "cpu") is not a
+    with device_guard(a):  # a no-op off CUDA
+        pass
+
+
+@needs_triton
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter's numpy meets inf/NaN
 def test_triton_sample_frustum():
     dev = device_for("triton")
     f, _ = volumes(B=1, C=2, D=5, H=6, W=7)

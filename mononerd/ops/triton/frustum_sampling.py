@@ -18,6 +18,8 @@ import torch
 import triton
 import triton.language as tl
 
+from mononerd.ops.triton import constant, device_guard
+
 
 def _interpret() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") == "1"
@@ -206,13 +208,14 @@ def _fs_bwd_kernel(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, g_ptr, gf_p
 
 
 def _params(features, origin, step, image_size, depth_range) -> torch.Tensor:
-    """float64 scalars of the kernels (Triton would pass Python floats as float32)."""
+    """float64 scalars of the kernels (Triton would pass Python floats as float32), uploaded
+    once per value (:func:`mononerd.ops.triton.constant`)."""
     h_img, w_img = image_size
     z_first, z_last = depth_range
     D, H, W = features.shape[2:]
     vals = (list(origin) + list(step) + [w_img - 1.0, h_img - 1.0, z_first, z_last - z_first]
             + [D - 1.0, H - 1.0, W - 1.0, D + 1.0, H + 1.0, W + 1.0])
-    return torch.tensor(vals, dtype=torch.float64, device=features.device)
+    return constant(vals, torch.float64, features.device)
 
 
 def _launch_shape(features, points, out_shape):
@@ -241,12 +244,13 @@ def forward(features, density, mats, points, origin, step, image_size, depth_ran
     fs, ds, ps, D, H, W = _common_args(features, density, points)
     params = _params(features, origin, step, image_size, depth_range)
     dummy = features
-    _fs_fwd_kernel[(triton.cdiv(n_items, block), B)](
-        features, density if density is not None else dummy, mats,
-        points if points is not None else dummy, params, out,
-        n_items, NX, NY, C, D, H, W, fs[0], fs[1], fs[2], fs[3], fs[4],
-        ds[0], ds[2], ds[3], ds[4], ps[0], ps[1], ps[2], *out.stride(),
-        POINTS=points is not None, GATED=density is not None, BLOCK=block, BC=bc, NCB=ncb)
+    with device_guard(features):
+        _fs_fwd_kernel[(triton.cdiv(n_items, block), B)](
+            features, density if density is not None else dummy, mats,
+            points if points is not None else dummy, params, out,
+            n_items, NX, NY, C, D, H, W, fs[0], fs[1], fs[2], fs[3], fs[4],
+            ds[0], ds[2], ds[3], ds[4], ps[0], ps[1], ps[2], *out.stride(),
+            POINTS=points is not None, GATED=density is not None, BLOCK=block, BC=bc, NCB=ncb)
     return out
 
 
@@ -261,14 +265,15 @@ def backward(g_out, features, density, mats, points, origin, step, image_size, d
     dummy = features
     qs = grad_features.stride() if grad_features is not None else (0,) * 5
     es = grad_density.stride() if grad_density is not None else (0,) * 5
-    _fs_bwd_kernel[(triton.cdiv(n_items, block), B)](
-        features, density if density is not None else dummy, mats,
-        points if points is not None else dummy, params, g_out,
-        grad_features if grad_features is not None else dummy,
-        grad_density if grad_density is not None else dummy,
-        n_items, NX, NY, C, D, H, W, fs[0], fs[1], fs[2], fs[3], fs[4],
-        ds[0], ds[2], ds[3], ds[4], ps[0], ps[1], ps[2], *g_out.stride(), *qs,
-        es[0], es[2], es[3], es[4],
-        POINTS=points is not None, GATED=density is not None,
-        NEED_F=grad_features is not None, NEED_D=grad_density is not None,
-        BLOCK=block, BC=bc, NCB=ncb, num_warps=8)
+    with device_guard(features):
+        _fs_bwd_kernel[(triton.cdiv(n_items, block), B)](
+            features, density if density is not None else dummy, mats,
+            points if points is not None else dummy, params, g_out,
+            grad_features if grad_features is not None else dummy,
+            grad_density if grad_density is not None else dummy,
+            n_items, NX, NY, C, D, H, W, fs[0], fs[1], fs[2], fs[3], fs[4],
+            ds[0], ds[2], ds[3], ds[4], ps[0], ps[1], ps[2], *g_out.stride(), *qs,
+            es[0], es[2], es[3], es[4],
+            POINTS=points is not None, GATED=density is not None,
+            NEED_F=grad_features is not None, NEED_D=grad_density is not None,
+            BLOCK=block, BC=bc, NCB=ncb, num_warps=8)
