@@ -6,6 +6,7 @@
 
 #include "common/simd.h"
 #include "common/vmath.h"
+#include "volume_render/volume_render.h"
 
 namespace py = pybind11;
 
@@ -65,6 +66,18 @@ PYBIND11_MODULE(MONONERD_MODULE, m) {
   m.def("vexp_f64", [](double x) { return mononerd::vmath::exp(x); });
   m.def("vexpm1_f32", [](float x) { return mononerd::vmath::expm1(x); });
   m.def("vexpm1_f64", [](double x) { return mononerd::vmath::expm1(x); });
+  // Constants of the volume_render contract (volume_render.h), keyed by dtype name;
+  // mononerd/ops/volume_render.py holds the same values and a test ties them.
+  {
+    namespace vr = mononerd::volume_render;
+    py::dict cutoff, beta_min;
+    cutoff["float32"] = vr::Cutoff<float>::value;
+    cutoff["float64"] = vr::Cutoff<double>::value;
+    beta_min["float32"] = vr::BetaMin<float>::value;
+    beta_min["float64"] = vr::BetaMin<double>::value;
+    m.attr("volume_render_cutoff") = cutoff;
+    m.attr("volume_render_beta_min") = beta_min;
+  }
   mononerd::bind_volume_render(m);
   mononerd::bind_frustum_sampling(m);
   mononerd::bind_boxes(m);

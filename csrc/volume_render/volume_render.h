@@ -10,14 +10,22 @@
 //   depth = sum_k w_k (t_k + t_{k+1}) / 2 + (1 - O) bg_depth[b]
 //
 // Stop index: kstop = first k with P_{k+1} > CUTOFF (the log-transmittance
-// below which exp underflows to 0 in the working precision), D if none; pstop =
-// P_kstop (P_D if kstop == D). Both are per-pixel forward outputs, so the
+// below which exp underflows to 0 in the working precision) or P_{k+1} NaN (a
+// NaN sdf or density at plane k), D if none; pstop = P_kstop (P_D if kstop == D;
+// finite unless an input is infinite). Both are per-pixel forward outputs, so the
 // backward replays the ray backwards from kstop with
 //   T_k = exp(-P_k),  P_k = P_{k+1} - tau_k  (a compensated hi + lo pair in T),
 //   R_k = alpha_k e_k + (1 - alpha_k) R_{k+1}            (stable, convex)
 //   dL/dtau_k = T_{k+1} (e_k - R_{k+1})
 // where e_k = dL/dw_k is the upstream gradient seen by weight k. Nothing per
-// sample is stored between the passes.
+// sample is stored between the passes. Behind kstop T_k is taken as 0 after the
+// cutoff (zero gradient) and as NaN after a NaN tau (the backward recomputes
+// tau_kstop to tell them apart), which gives the reference's pattern: the value
+// gradients of the planes before the NaN stay finite, the rest of the ray is NaN.
+//
+// beta (SDF mode) must be >= BetaMin<T> after rounding to T: then 1/beta and
+// 1/beta^2, the scales of sigma, dsigma/ds and dsigma/dbeta, are finite normal
+// numbers (a subnormal beta would also read as 0 under the kernels' DAZ mode).
 //
 // Layouts (element strides; the last axis W must have unit stride):
 //   values [B,K,D,H,W] (K may be 0), field [B,D,H,W], t [B,D+1], ray_norm [B,H,W]
@@ -41,6 +49,17 @@ struct Cutoff<float> {
 template <>
 struct Cutoff<double> {
   static constexpr double value = 708.0;  // exp(-708) ~ 3.3e-308
+};
+
+template <typename T>
+struct BetaMin;
+template <>
+struct BetaMin<float> {
+  static constexpr double value = 1e-18;  // 1/beta^2 = 1e36 < FLT_MAX ~ 3.4e38
+};
+template <>
+struct BetaMin<double> {
+  static constexpr double value = 1e-150;  // 1/beta^2 = 1e300 < DBL_MAX ~ 1.8e308
 };
 
 }  // namespace volume_render

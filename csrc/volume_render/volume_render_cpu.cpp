@@ -13,6 +13,7 @@
 #include <algorithm>
 #include <limits>
 #include <optional>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -109,6 +110,11 @@ Inputs<T> make_inputs(const std::optional<py::array>& values, const py::array& f
   if (mode != kSdf && mode != kDensity) throw std::invalid_argument("mode: expected 0 or 1");
   in.mode = mode;
   in.beta = static_cast<T>(beta);
+  if (mode == kSdf && !(in.beta >= static_cast<T>(BetaMin<T>::value)))
+    throw std::invalid_argument(std::string("beta: must be >= ") +
+                                (std::is_same_v<T, float> ? "1e-18 for float32"
+                                                          : "1e-150 for float64") +
+                                " (SDF mode)");
   in.t = view<const T, 2>(t, "t");
   check_dim(in.t, 0, in.B, "t");
   check_dim(in.t, 1, in.D + 1, "t");
@@ -259,7 +265,9 @@ inline void march_block(const Inputs<T>& in, const Outputs<T>& out, const Planes
     const V Pn = s.P - ntau[j];
     const V bb = Pn - s.P;
     const V err = (s.P - (Pn - bb)) - (ntau[j] + bb);
-    s.live &= ~(Pn > cutoff);
+    // A NaN tau (a NaN sdf or density) stops the ray here as the cutoff does: P
+    // freezes at the finite P_k, which the backward replays from (see below).
+    s.live &= Pn <= cutoff;
     s.kst -= s.live;
     s.P -= vmath::bit_cast<V>(vmath::bit_cast<M>(ntau[j]) & s.live);  // Pn while live
     s.Pc += vmath::bit_cast<V>(vmath::bit_cast<M>(err) & s.live);
@@ -377,6 +385,10 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
     alignas(64) double gbeta[kTile];  // dL/dbeta sums terms of both signs: keep double
     alignas(64) T R[kTile], Tn[kTile], e[kTile], gOt[kTile], gD[kTile], rn[kTile], wk[kTile];
     alignas(64) int32_t kst[kTile];
+    // T_k for the samples behind a ray's stop index: 0 when the ray stopped at the
+    // cutoff (they get exactly zero gradient), NaN when it stopped at a NaN tau
+    // (the reference's weights are NaN from there on, and so are its gradients).
+    alignas(64) T behind[kTile];
     double row_beta = 0.0;
     for (int64_t w0 = 0; w0 < W; w0 += kTile) {
       const int64_t n = std::min(kTile, W - w0);
@@ -394,14 +406,26 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
         run[w] = static_cast<T>(psp[w]);
         run_lo[w] = static_cast<T>(psp[w] - static_cast<double>(run[w]));
         R[w] = T(0);
-        // T_D: nonzero only when the ray never reached the cutoff.
-        Tn[w] = kst[w] == static_cast<int32_t>(D) ? static_cast<T>(vmath::exp(-psp[w])) : T(0);
+        behind[w] = T(0);
+        if (kst[w] < static_cast<int32_t>(D)) {
+          // Did the forward stop this ray at a NaN tau rather than at the cutoff?
+          const int64_t k = kst[w];
+          T sigma = *in.field.ptr(b, k, h, w0 + w);
+          if constexpr (kSdfMode) sigma = laplace_density(sigma, inv_beta).sigma;
+          const T tau = sigma * ((in.t(b, k + 1) - in.t(b, k)) * rn[w]);
+          if (tau != tau) behind[w] = std::numeric_limits<T>::quiet_NaN();
+        }
+        // T_D: nonzero only when the ray never stopped.
+        Tn[w] = kst[w] == static_cast<int32_t>(D) ? static_cast<T>(vmath::exp(-psp[w]))
+                                                  : behind[w];
         gbeta[w] = 0.0;
       }
       // Samples beyond every ray's stop index get exactly zero gradient (their
-      // transmittance is below the cutoff): start the replay at the last one.
+      // transmittance is below the cutoff): start the replay at the last one. A
+      // ray stopped by a NaN needs NaN gradients there: the replay covers all planes.
       int32_t kmax = 0;
-      for (int64_t w = 0; w < n; ++w) kmax = std::max(kmax, kst[w]);
+      for (int64_t w = 0; w < n; ++w)
+        kmax = std::max(kmax, behind[w] != T(0) ? static_cast<int32_t>(D) : kst[w]);
       const int64_t d_last = std::min<int64_t>(kmax, D - 1);
       for (int64_t d = D - 1; d > d_last; --d) {
         T* gf = grad_field.ptr(b, d, h, w0);
@@ -471,7 +495,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
           const T p_lo = at_stop ? run_lo[w] : run_lo[w] + err;
           // exp(-hi - lo) = exp(-hi) (1 - lo) to first order (|lo| <= ulp(hi)).
           const T Tex =
-              active ? attenuation<kSdfMode>(-p_hi).exp * (T(1) - p_lo) : T(0);
+              active ? attenuation<kSdfMode>(-p_hi).exp * (T(1) - p_lo) : behind[w];
           run[w] = active ? p_hi : run[w];
           run_lo[w] = active ? p_lo : run_lo[w];
           const T gtau = Tn[w] * (e[w] - R[w]);

@@ -40,7 +40,12 @@ from mononerd.ops import _ext
 from mononerd.ops._checks import check_dims, check_tensor, unit_last_stride
 
 _OP = "volume_render"
-_CUTOFF = {torch.float32: 87.0, torch.float64: 708.0}  # see csrc/volume_render/volume_render.h
+# Constants of csrc/volume_render/volume_render.h (exported by the C++ module as
+# volume_render_cutoff / volume_render_beta_min; a test checks that they agree).
+# _CUTOFF: the log-transmittance where a ray stops (exp underflows below it).
+_CUTOFF = {torch.float32: 87.0, torch.float64: 708.0}
+# BETA_MIN: the smallest beta accepted, in the compute dtype: 1/beta^2 stays finite.
+BETA_MIN = {torch.float32: 1e-18, torch.float64: 1e-150}
 
 
 class RenderOutput(NamedTuple):
@@ -235,6 +240,11 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     ray_norm = check_tensor(_OP, "ray_norm", ray_norm, 3, "[B, H, W]", dtype=dtype,
                             device=device, like=like)
     check_dims(_OP, "ray_norm", ray_norm, (B, H, W), f"[B, H, W] = [{B}, {H}, {W}]", src)
+    # Value checks: each reads its tensor once and syncs with the host, so they are
+    # skipped while torch.compile traces (the values are not known then).
+    checkable = device.type != "meta" and not torch.compiler.is_compiling()
+    if checkable:
+        _check_values(t, ray_norm, density)
     K = 0
     if values is not None:
         values = check_tensor(_OP, "values", values, 5, "[B, K, D, H, W]", dtype=dtype,
@@ -252,10 +262,15 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
         if beta.dim() != 0 or not beta.is_floating_point():
             raise ValueError(f"{_OP}: beta must be a 0-dim floating tensor > 0, got shape "
                              f"{tuple(beta.shape)} and dtype {beta.dtype}")
-        checkable = beta.device.type != "meta" and not torch.compiler.is_compiling()
-        if checkable and not bool(beta.detach() > 0):
-            raise ValueError(f"{_OP}: beta must be > 0, got {float(beta)}")
+        if beta.device.type == "meta" and device.type != "meta":
+            raise ValueError(f"{_OP}: beta must hold a value (like {like}, on device "
+                             f"{device}), got a tensor on the meta device")
         beta = beta.to(device=device, dtype=dtype)
+        # checked after the cast: a float64 beta may round to 0 in float32
+        if checkable and not bool(beta.detach() >= BETA_MIN[dtype]):
+            raise ValueError(f"{_OP}: beta must be >= {BETA_MIN[dtype]:g} in {dtype} (the "
+                             f"dtype of {like}; 1/beta^2 must be finite), got "
+                             f"{float(beta):g} after the cast")
     elif beta is not None:
         raise ValueError(f"{_OP}: beta is only used with sdf; pass density alone")
     else:
@@ -263,7 +278,7 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     bg = _background(bg_value, K, dtype, device)
     if bg_depth is None:
         bgd = t[:, D]
-    elif isinstance(bg_depth, (int, float)):
+    elif isinstance(bg_depth, (int, float)) and not isinstance(bg_depth, bool):
         bgd = torch.full((B,), float(bg_depth), dtype=dtype, device=device)
     else:
         raise TypeError(f"{_OP}: bg_depth must be a float or None, got {type(bg_depth).__name__}")
@@ -271,9 +286,25 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     return values, t, ray_norm, field, sdf is not None, beta, bg, bgd, resolved
 
 
+def _check_values(t: Tensor, ray_norm: Tensor, density: Optional[Tensor]) -> None:
+    """The value checks of the arguments (not of beta): one reduction over each of t
+    [B, D+1], ray_norm [B, H, W] and density [B, D, H, W] with a host sync each."""
+    if t.shape[1] > 1 and not bool((t[:, 1:] >= t[:, :-1]).all()):
+        raise ValueError(f"{_OP}: t must be non-decreasing along each row (and not NaN)")
+    if not bool((ray_norm >= 0).all()):
+        raise ValueError(f"{_OP}: ray_norm must be >= 0 (and not NaN)")
+    if density is not None and bool((density < 0).any()):
+        raise ValueError(f"{_OP}: density must be >= 0, got a minimum of "
+                         f"{float(density.detach().min()):g}")
+
+
 def _background(bg_value, K, dtype, device) -> Tensor:
     if bg_value is None:
         return torch.zeros(K, dtype=dtype, device=device)
+    if isinstance(bg_value, bool) or (isinstance(bg_value, torch.Tensor)
+                                      and not bg_value.is_floating_point()):
+        raise TypeError(f"{_OP}: bg_value must be a float, a floating [K] tensor or None, "
+                        f"got {bg_value!r}")
     if isinstance(bg_value, (int, float)):
         return torch.full((K,), float(bg_value), dtype=dtype, device=device)
     if isinstance(bg_value, torch.Tensor):
@@ -296,12 +327,18 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
 
     Args:
         values: [B, K, D, H, W] per-plane values (RGB: K = 3), or None.
-        t: [B, D+1] increasing plane boundaries (optical-axis depth, metres).
-        ray_norm: [B, H, W] > 0, ||K^-1 [u, v, 1]|| per pixel, so that the ray
+        t: [B, D+1] non-decreasing plane boundaries (optical-axis depth, metres).
+        ray_norm: [B, H, W] >= 0, ||K^-1 [u, v, 1]|| per pixel, so that the ray
             length between planes k and k+1 is delta_k = (t_{k+1} - t_k) * ray_norm.
         sdf: [B, D, H, W] signed distance; needs ``beta``. Exclusive with ``density``.
-        beta: 0-dim tensor > 0 (the effective beta; differentiable).
+            A NaN sdf (or density) gives NaN weights from its plane on, and NaN
+            gradients along that ray except the value gradients of the planes before
+            it, on every backend.
+        beta: 0-dim tensor, the effective beta (differentiable); after the cast to the
+            dtype of ``sdf`` it must be >= ``BETA_MIN[dtype]`` (1e-18 for float32,
+            1e-150 for float64), so that 1/beta^2 is finite.
         density: [B, D, H, W] >= 0 volume density sigma.
+
         bg_value: background value (float or [K] tensor, a constant); None: no
             background term.
         bg_depth: background depth; None: the far bound t[:, D]; 0.0 disables it.
@@ -315,6 +352,11 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     Gradients flow to ``values``, ``sdf`` or ``density``, and ``beta`` (also through
     the returned weights); ``t``, ``ray_norm`` and the background are treated as
     constants. All inputs share one dtype (float32 or float64) and device.
+
+    Raises ValueError for a decreasing or NaN ``t``, a negative or NaN ``ray_norm``, a
+    negative ``density`` or a too small ``beta``. These value checks (one reduction
+    over each of t, ray_norm and density, each with a host sync) are skipped while
+    ``torch.compile`` traces.
     """
     if not isinstance(return_weights, bool):
         raise TypeError(f"{_OP}: return_weights must be a bool")

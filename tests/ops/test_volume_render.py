@@ -387,6 +387,101 @@ def test_nonfinite_inputs_propagate(backend):
         assert rel_err(a[m], b[m]) <= TOL32
 
 
+@pytest.mark.parametrize("backend", FUSED_BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("mode, plane", [("sdf", 3), ("sdf", 0), ("sdf", 5), ("density", 2)])
+def test_nan_plane_keeps_earlier_value_gradients(backend, dtype, mode, plane):
+    """A NaN sdf (density) at one plane of one ray: the fused backward replays the ray
+    from its stop index, and must give the reference's pattern: the value gradients of
+    the planes before the NaN finite (and equal), NaN from it on; other rays unaffected."""
+    case = make_case(B=2, K=2, D=6, H=2, W=5, dtype=dtype, seed=3, device=device_for(backend))
+    if mode == "density":
+        case["sdf"] = case["sdf"].abs()
+    case["sdf"][1, plane, 1, 2] = float("nan")
+    out, grads = render_and_grad(case, backend, mode=mode)
+    ref, ref_grads = render_and_grad(case, "torch", mode=mode)
+    gv = grads[0]
+    assert torch.isfinite(gv[1, :, :plane, 1, 2]).all()
+    assert torch.isnan(gv[1, :, plane:, 1, 2]).all()
+    for a, b in zip((*out, *grads), (*ref, *ref_grads)):
+        if a is None:
+            continue
+        assert torch.equal(torch.isnan(a), torch.isnan(b))
+        m = torch.isfinite(b)
+        assert close(a[m], b[m], TOL32 if dtype == torch.float32 else 1e-10)
+    # every other ray is finite
+    others = torch.ones(2, 2, 5, dtype=torch.bool)
+    others[1, 1, 2] = False
+    assert torch.isfinite(gv.permute(0, 3, 4, 1, 2)[others.to(gv.device)]).all()
+    assert torch.isfinite(grads[1].permute(0, 2, 3, 1)[others.to(gv.device)]).all()
+
+
+@pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_smallest_beta_is_finite_and_accurate(backend, dtype):
+    """At beta = BETA_MIN (1/beta^2 finite) every backend gives finite outputs and value
+    and sdf gradients, equal to the reference's; sdf near 0 makes e = exp(-|s|/beta)
+    nonzero somewhere."""
+    from mononerd.ops.volume_render import BETA_MIN
+
+    beta = BETA_MIN[dtype]
+    case = make_case(B=1, K=2, D=5, H=2, W=4, dtype=dtype, beta=beta, device=device_for(backend))
+    case["sdf"] = case["sdf"] * beta
+    out, grads = render_and_grad(case, backend)
+    ref, ref_grads = render_and_grad(case, "torch")
+    for a, b in zip((*out, *grads[:2]), (*ref, *ref_grads[:2])):
+        if a is not None:
+            assert torch.isfinite(a).all()
+            assert close(a, b, TOL32 if dtype == torch.float32 else 1e-10)
+
+
+@pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
+@pytest.mark.parametrize("dtype, beta", [
+    (torch.float32, 1e-39), (torch.float32, 5e-19), (torch.float32, 1e-30),
+    (torch.float64, 1e-310), (torch.float64, 5e-151), (torch.float64, 0.0)])
+def test_too_small_beta_is_rejected(backend, dtype, beta):
+    """Subnormal beta gave NaN depth on cpp and triton (their DAZ mode reads it as 0),
+    and a beta below BETA_MIN NaN gradients on triton: rejected on every backend."""
+    case = make_case(B=1, K=2, D=3, H=1, W=2, dtype=dtype, device=device_for(backend))
+    with pytest.raises(ValueError, match=r"beta must be >= 1e-(18|150)"):
+        volume_render(case["values"], case["t"], case["ray_norm"], sdf=case["sdf"],
+                      beta=torch.tensor(beta, dtype=dtype, device=case["t"].device),
+                      backend=backend)
+
+
+@pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
+def test_beta_is_checked_after_the_cast(backend):
+    """A float64 beta of 1e-300 is > 0 but rounds to 0 for float32 sdf: rejected."""
+    case = make_case(B=1, K=2, D=3, H=1, W=2, device=device_for(backend))
+    with pytest.raises(ValueError, match=r"beta must be >= 1e-18 in torch.float32.*got 0"):
+        volume_render(case["values"], case["t"], case["ray_norm"], sdf=case["sdf"],
+                      beta=torch.tensor(1e-300, dtype=torch.float64), backend=backend)
+
+
+def test_kernel_rejects_too_small_beta():
+    import numpy as np
+
+    args = lambda beta: (None, np.zeros((1, 2, 2, 3), np.float32), 0, beta,  # noqa: E731
+                         np.zeros((1, 3), np.float32), np.ones((1, 2, 3), np.float32),
+                         np.zeros(0, np.float32), np.zeros(1, np.float32), None,
+                         np.zeros((1, 2, 3), np.float32), np.zeros((1, 2, 3), np.float32), None,
+                         np.zeros((1, 2, 3), np.int32), np.zeros((1, 2, 3)), 1)
+    with pytest.raises(ValueError, match="beta: must be >= 1e-18"):
+        _C.volume_render_forward(*args(1e-39))
+    _C.volume_render_forward(*args(1e-18))
+
+
+def test_constants_match_the_cpp_header():
+    """_CUTOFF and BETA_MIN mirror volume_render.h; both C++ modules export them."""
+    from mononerd.ops import _ext
+    from mononerd.ops.volume_render import _CUTOFF, BETA_MIN
+
+    for mod in {_C, _ext.ext()}:
+        assert mod.volume_render_cutoff == {str(k).split(".")[1]: v for k, v in _CUTOFF.items()}
+        assert mod.volume_render_beta_min == {str(k).split(".")[1]: v
+                                              for k, v in BETA_MIN.items()}
+
+
 def test_sdf_to_density_stable_and_exact():
     beta = torch.tensor(1e-4, dtype=torch.float32)
     s = torch.tensor([-1.0, -1e-3, -1e-5, 0.0, 1e-5, 1e-3, 1.0])
@@ -484,8 +579,8 @@ def _call(**overrides):
     (dict(values=torch.zeros(2, 3, 4, 2, 5, dtype=torch.float64)), TypeError,
      r"values must have dtype"),
     (dict(sdf=torch.zeros(2, 4, 2, 5, dtype=torch.int32)), TypeError, r"float32 or float64"),
-    (dict(beta=torch.tensor(0.0)), ValueError, r"beta must be > 0"),
-    (dict(beta=torch.tensor(-1.0)), ValueError, r"beta must be > 0"),
+    (dict(beta=torch.tensor(0.0)), ValueError, r"beta must be >= 1e-18"),
+    (dict(beta=torch.tensor(-1.0)), ValueError, r"beta must be >= 1e-18"),
     (dict(beta=torch.tensor([0.1])), ValueError, r"beta must be a 0-dim"),
     (dict(beta=0.1), TypeError, r"beta must be a 0-dim tensor"),
     (dict(beta=None), TypeError, r"beta must be a 0-dim tensor"),
@@ -496,8 +591,26 @@ def _call(**overrides):
     (dict(bg_depth="far"), TypeError, r"bg_depth must be a float"),
     (dict(sdf=[[0.0]]), TypeError, r"sdf must be a torch.Tensor"),
     (dict(return_weights=1), TypeError, r"return_weights must be a bool"),
+    (dict(beta=torch.tensor(float("nan"))), ValueError, r"beta must be >="),
+    (dict(beta=torch.tensor(0.1, device="meta")), ValueError,
+     r"beta must hold a value.*meta device"),
+    (dict(t=torch.tensor([[2.0, 3.0, 5.0, 4.0, 6.0]] * 2)), ValueError,
+     r"t must be non-decreasing"),
+    (dict(t=torch.tensor([[6.0, 5.0, 4.0, 3.0, 2.0]] * 2)), ValueError,
+     r"t must be non-decreasing"),
+    (dict(t=torch.tensor([[2.0, 3.0, float("nan"), 5.0, 6.0]] * 2)), ValueError,
+     r"t must be non-decreasing.*not NaN"),
+    (dict(ray_norm=-torch.ones(2, 2, 5)), ValueError, r"ray_norm must be >= 0"),
+    (dict(ray_norm=torch.full((2, 2, 5), float("nan"))), ValueError,
+     r"ray_norm must be >= 0.*not NaN"),
+    (dict(sdf=None, beta=None, density=torch.tensor([100.0, -100.0, 0.5, 0.5]).view(
+        1, 4, 1, 1).expand(2, 4, 2, 5)), ValueError, r"density must be >= 0.*-100"),
+    (dict(bg_value=True), TypeError, r"bg_value must be a float"),
+    (dict(bg_value=torch.ones(3, dtype=torch.bool)), TypeError, r"bg_value must be a float"),
+    (dict(bg_value=torch.tensor(1)), TypeError, r"bg_value must be a float"),
+    (dict(bg_depth=True), TypeError, r"bg_depth must be a float"),
 ])
-@pytest.mark.parametrize("backend", ["torch", "cpp"])
+@pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
 def test_bad_input(overrides, exc, match, backend):
     with pytest.raises(exc, match=match):
         _call(**{"backend": backend, **overrides})

@@ -28,8 +28,9 @@ def _laplace(s, inv_beta):
     e = tl.exp(tl.where(s > 0, -s, s) * inv_beta)
     half_e = 0.5 * e
     sigma = inv_beta * tl.where(s > 0, half_e, 1.0 - half_e)
-    dsds = -inv_beta * inv_beta * half_e
-    inner = tl.where(s > 0, inv_beta * half_e * (1.0 - s * inv_beta), sigma + s * dsds)
+    ce = inv_beta * half_e  # 0 where half_e is: never (inv_beta * inv_beta) x 0 = inf x 0
+    dsds = -inv_beta * ce
+    inner = tl.where(s > 0, ce * (1.0 - s * inv_beta), sigma + s * dsds)
     dsdb = -inner * inv_beta
     return sigma, dsds, dsdb
 
@@ -89,7 +90,8 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
         Pn = P + tau
         bb = Pn - P
         err = (P - (Pn - bb)) + (tau - bb)
-        cross = (kst == D) & (Pn > CUTOFF)
+        # a NaN tau stops the ray as the cutoff does (P_k stays finite for the backward)
+        cross = (kst == D) & ((Pn > CUTOFF) | (Pn != Pn))
         pst = tl.where(cross, P, pst)
         pst_lo = tl.where(cross, Pc, pst_lo)
         kst = tl.where(cross, d, kst)
@@ -131,7 +133,19 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     run = pstop.to(rn.dtype)  # P_{k+1} as the pair run + run_lo
     run_lo = (pstop - run.to(tl.float64)).to(rn.dtype)
     R = tl.zeros([BLOCK], rn.dtype)
-    t_next = tl.where(kst == D, tl.exp(-run) * (1.0 - run_lo), 0.0)  # T_D
+    # T_k behind the stop index: 0 after the cutoff, NaN after a NaN tau (as the
+    # reference's weights and gradients are there)
+    stopped = mask & (kst < D)
+    f_stop = tl.load(field_ptr + (b * D + kst) * HW + offs, mask=stopped, other=0.0)
+    t0_stop = tl.load(t_ptr + b * (D + 1) + kst, mask=stopped, other=0.0)
+    t1_stop = tl.load(t_ptr + b * (D + 1) + kst + 1, mask=stopped, other=0.0)
+    if SDF:
+        sigma_stop, _, _ = _laplace(f_stop, inv_beta)
+    else:
+        sigma_stop = f_stop
+    tau_stop = sigma_stop * ((t1_stop - t0_stop) * rn)
+    behind = tl.where(stopped & (tau_stop != tau_stop), float("nan"), 0.0).to(rn.dtype)
+    t_next = tl.where(kst == D, tl.exp(-run) * (1.0 - run_lo), behind)  # T_D
     g_beta = tl.zeros([BLOCK], tl.float64)
     for i in range(0, D):
         d = D - 1 - i
@@ -162,7 +176,7 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
         err = (run - (s_hi - bb)) + (-tau - bb)
         p_hi = tl.where(at_stop, run, s_hi)
         p_lo = tl.where(at_stop, run_lo, run_lo + err)
-        t_ex = tl.where(active, tl.exp(-tl.where(active, p_hi, 0.0)) * (1.0 - p_lo), 0.0)
+        t_ex = tl.where(active, tl.exp(-tl.where(active, p_hi, 0.0)) * (1.0 - p_lo), behind)
         run = tl.where(active, p_hi, run)
         run_lo = tl.where(active, p_lo, run_lo)
         g_tau = t_next * (e - R)
