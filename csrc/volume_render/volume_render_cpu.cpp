@@ -11,6 +11,7 @@
 #include <pybind11/stl.h>
 
 #include <algorithm>
+#include <cmath>
 #include <limits>
 #include <optional>
 #include <string>
@@ -46,7 +47,9 @@ inline Laplace<V> laplace_density(V s, S inv_beta) {
   // sigma = g(s/beta)/beta  =>  d sigma / d beta = -(sigma + s dsigma/ds) / beta,
   // which for s > 0 is -(ce / beta) (1 - s / beta): factored, it has no
   // cancellation near s = beta; for s <= 0 both terms are >= 0.
-  const V inner = s > S(0) ? ce * (S(1) - s * inv_beta) : sigma + s * dsds;
+  // Explicit fmas: the same rounding whether or not the compiler contracts (for
+  // s > 0 near beta, 1 - s / beta cancels).
+  const V inner = s > S(0) ? ce * std::fma(-s, inv_beta, S(1)) : std::fma(s, dsds, sigma);
   const V dsdb = -inner * inv_beta;
   return {sigma, dsds, dsdb};
 }
@@ -383,7 +386,13 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
     // forward's compensated sum, without double arithmetic in the loop).
     alignas(64) T run[kTile], run_lo[kTile];
     alignas(64) double gbeta[kTile];  // dL/dbeta sums terms of both signs: keep double
-    alignas(64) T R[kTile], Tn[kTile], e[kTile], gOt[kTile], gD[kTile], rn[kTile], wk[kTile];
+    // e_k, R_{k+1} and the constant part of e in double: dL/dtau_k = T_{k+1} (e_k -
+    // R_{k+1}) is a difference of close numbers, which magnifies every rounding of
+    // them, so in float the sdf and (more so: a sum over all samples of both signs)
+    // the beta gradients would depend on the compiler's FMA contraction. Each float
+    // x float product is exact in double.
+    alignas(64) double R[kTile], e[kTile], gOt[kTile];
+    alignas(64) T Tn[kTile], gD[kTile], rn[kTile], wk[kTile];
     alignas(64) int32_t kst[kTile];
     // T_k for the samples behind a ray's stop index: 0 when the ray stopped at the
     // cutoff (they get exactly zero gradient), NaN when it stopped at a NaN tau
@@ -400,12 +409,12 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
       const double* psp = pstop.ptr(b, h, w0);
       for (int64_t w = 0; w < n; ++w) {
         gD[w] = gdp[w];
-        gOt[w] = gop[w] - gdp[w] * bgd;
+        gOt[w] = static_cast<double>(gop[w]) - static_cast<double>(gdp[w]) * bgd;
         rn[w] = rnp[w];
         kst[w] = ksp[w];
         run[w] = static_cast<T>(psp[w]);
         run_lo[w] = static_cast<T>(psp[w] - static_cast<double>(run[w]));
-        R[w] = T(0);
+        R[w] = 0.0;
         behind[w] = T(0);
         if (kst[w] < static_cast<int32_t>(D)) {
           // Did the forward stop this ray at a NaN tau rather than at the cutoff?
@@ -443,7 +452,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
         T* dst = gv.data() + c * kTile;
         for (int64_t w = 0; w < n; ++w) {
           dst[w] = g[w];
-          gOt[w] -= g[w] * bg;
+          gOt[w] -= static_cast<double>(g[w]) * bg;
         }
       }
       for (int64_t d = d_last; d >= 0; --d) {
@@ -463,15 +472,15 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
         const T dt = t1 - t0, mid = T(0.5) * (t0 + t1);
         // e_k = dL/dw_k: everything the weight of this sample feeds.
         const T* gw = g_weights ? g_weights->ptr(b, d, h, w0) : nullptr;
-        for (int64_t w = 0; w < n; ++w) e[w] = gOt[w] + gD[w] * mid;
+        for (int64_t w = 0; w < n; ++w) e[w] = gOt[w] + static_cast<double>(gD[w]) * mid;
         if (gw) {
-          for (int64_t w = 0; w < n; ++w) e[w] += gw[w];
+          for (int64_t w = 0; w < n; ++w) e[w] += static_cast<double>(gw[w]);
         }
         for (int64_t c = 0; c < Kg; ++c) {
           const T* v = in.values->ptr(b, c, d, h, w0);
           const T* g = gv.data() + c * kTile;
 #pragma omp simd
-          for (int64_t w = 0; w < n; ++w) e[w] += g[w] * v[w];
+          for (int64_t w = 0; w < n; ++w) e[w] += static_cast<double>(g[w]) * v[w];
         }
         const T* f = in.field.ptr(b, d, h, w0);
         T* gf = grad_field.ptr(b, d, h, w0);
@@ -498,13 +507,13 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
               active ? attenuation<kSdfMode>(-p_hi).exp * (T(1) - p_lo) : behind[w];
           run[w] = active ? p_hi : run[w];
           run_lo[w] = active ? p_lo : run_lo[w];
-          const T gtau = Tn[w] * (e[w] - R[w]);
-          R[w] = alpha * e[w] + E * R[w];
+          const double gtau = static_cast<double>(Tn[w]) * (e[w] - R[w]);
+          R[w] = static_cast<double>(alpha) * e[w] + static_cast<double>(E) * R[w];
           Tn[w] = Tex;
           wk[w] = Tex * alpha;
-          const T gsigma = gtau * scale;
-          gf[w] = gsigma * L.dsigma_ds;
-          gbeta[w] += static_cast<double>(gsigma * L.dsigma_dbeta);
+          const double gsigma = gtau * static_cast<double>(scale);
+          gf[w] = static_cast<T>(gsigma * static_cast<double>(L.dsigma_ds));
+          gbeta[w] += gsigma * static_cast<double>(L.dsigma_dbeta);
         }
         if (grad_values) {
           for (int64_t c = 0; c < K; ++c) {

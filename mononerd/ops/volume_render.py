@@ -203,10 +203,16 @@ def _backward(ctx, g_values, g_depth, g_opacity, g_weights, _g_kstop, _g_pstop):
     need_v = ctx.needs_input_grad[0]
     has_gv = ctx.has_values and g_values is not None and g_values.numel() > 0
     gw = g_weights if ctx.return_weights and g_weights is not None else None
+    g_opacity = _pixel_grad(g_opacity, field)
+    if gw is not None and gw.numel() > 0 and all(st == 0 for st in gw.stride()):
+        # One value for every weight (weights.sum() in the loss: an expanded scalar).
+        # Every dL/dw_k gains it, as from the opacity (= sum_k w_k): fold it into the
+        # opacity gradient instead of copying it out to [B, D, H, W].
+        g_opacity = g_opacity + gw.as_strided((), (), gw.storage_offset())
+        gw = None
     grad_v, grad_f, grad_beta = _fused_backward(
         values, field, ctx.sdf_mode, beta, t, ray_norm, bg_value, bg_depth, kstop, pstop,
-        g_values.contiguous() if has_gv else None,
-        _pixel_grad(g_depth, field), _pixel_grad(g_opacity, field),
+        g_values.contiguous() if has_gv else None, _pixel_grad(g_depth, field), g_opacity,
         gw.contiguous() if gw is not None else None, bool(need_v and ctx.has_values),
         ctx.backend)
     if not (need_v and ctx.has_values):

@@ -201,6 +201,28 @@ def test_small_shapes(backend, shape):
     assert_parity(make_case(B, K, D, H, W, device=device_for(backend)), backend)
 
 
+@pytest.mark.parametrize("params", [
+    dict(B=1, K=1, D=8, H=1, W=22, seed=2020, surface=False, beta=0.20219329995844387,
+         sdf_scale=0.4510570199183925),
+    dict(B=2, K=3, D=11, H=1, W=25, seed=8515, surface=True, beta=0.0004479914334031534,
+         sdf_scale=0.008291292069657745),
+    dict(B=3, K=1, D=12, H=1, W=31, seed=6673, surface=False, beta=0.0034084181948060162,
+         sdf_scale=0.00023987149618886463),
+])
+def test_cpp_beta_gradient_accuracy(params):
+    """dL/dbeta sums terms of both signs over every sample, so it magnifies the rounding
+    of dL/dtau = T (e - R), a difference of close numbers. The kernel forms e and R in
+    double and 1 - s / beta with an explicit fma: then these cases (found by a random
+    search) meet the property test's bound with or without FMA contraction; with e and R
+    in float they missed it in both builds (errors 1.0e-5 to 1.5e-5)."""
+    case = make_case(**params)
+    _, grads = render_and_grad(case, "cpp")
+    _, ref32 = render_and_grad(case, "torch")
+    _, exact = render_and_grad({k: v.double() for k, v in case.items()}, "torch")
+    tol = max(TOL32, 4.0 * rel_err(ref32[-1], exact[-1]))
+    assert rel_err(grads[-1], exact[-1]) <= tol / 2, (rel_err(grads[-1], exact[-1]), tol)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("K", [0, 1, 3, 4])
 @pytest.mark.parametrize("D", [7, 8, 19])
@@ -355,6 +377,55 @@ def test_empty_batch_or_image(backend, B, H, W):
     assert out.values.shape == (B, 3, H, W) and out.depth.shape == (B, H, W)
     (out.values.sum() + out.depth.sum()).backward()
     assert sdf.grad.shape == sdf.shape and values.grad.shape == values.shape
+
+
+@pytest.mark.parametrize("backend", FUSED_BACKENDS)
+@pytest.mark.parametrize("layout", ["stride0", "transposed", "strided"])
+def test_upstream_gradient_layouts(backend, layout):
+    """Upstream gradients as autograd hands them over: expanded scalars (out.sum()), and
+    non-contiguous ones; the input gradients equal those of dense upstream gradients
+    holding the same values (a constant weights gradient is folded into the opacity's)."""
+    dev = device_for(backend)
+    case = make_case(B=2, K=3, D=5, H=3, W=7, device=dev)
+    g = torch.Generator().manual_seed(5)
+
+    def grads(gs_of):
+        leaves = [case[k].detach().clone().requires_grad_() for k in ("values", "sdf", "beta")]
+        out = volume_render(leaves[0], case["t"], case["ray_norm"], sdf=leaves[1],
+                            beta=leaves[2], return_weights=True, backend=backend)
+        outs = [out.values, out.depth, out.opacity, out.weights]
+        return torch.autograd.grad(outs, leaves, gs_of(outs))
+
+    dense_g = None
+    if layout == "stride0":
+        got = grads(lambda outs: [torch.tensor(c, device=dev).expand(o.shape)
+                                  for c, o in zip((0.7, -0.2, 0.4, 0.3), outs)])
+        dense = grads(lambda outs: [torch.full_like(o, c)
+                                    for c, o in zip((0.7, -0.2, 0.4, 0.3), outs)])
+    else:
+        def dense_of(outs):
+            nonlocal dense_g
+            if dense_g is None:
+                dense_g = [torch.randn(o.shape, generator=g).to(o) for o in outs]
+            return dense_g
+
+        dense = grads(dense_of)
+
+        def relaid(outs):
+            res = []
+            for x in dense_of(outs):
+                if layout == "transposed":
+                    y = x.transpose(-1, -2).contiguous().transpose(-1, -2)
+                else:  # every other element of a wider buffer along W
+                    y = torch.zeros(*x.shape[:-1], 2 * x.shape[-1]).to(x)[..., ::2]
+                    y.copy_(x)
+                assert not y.is_contiguous() and torch.equal(y, x)
+                res.append(y)
+            return res
+
+        got = grads(relaid)
+    for a, b in zip(got, dense):
+        assert close(a, b, 1e-6), rel_err(a, b)
 
 
 def test_weights_without_values_grad():
