@@ -199,6 +199,7 @@ struct GroupState {
   simd::Vec<T> Tr;        // transmittance
   simd::Mask<T> live;     // all ones while P <= CUTOFF
   simd::Mask<T> kst;      // live planes so far: kstop at the end
+  simd::Mask<T> neg;      // a negative density was seen (density mode; invalid input)
 
   static GroupState start() {
     GroupState s;
@@ -206,6 +207,7 @@ struct GroupState {
     s.Tr = simd::splat<T>(1);
     s.live = simd::splat_int<T>(-1);
     s.kst = simd::Mask<T>{};
+    s.neg = simd::Mask<T>{};
     return s;
   }
 };
@@ -252,6 +254,7 @@ inline void march_block(const Inputs<T>& in, const Outputs<T>& out, const Planes
       sigma = laplace_sigma(sdf_or_density, inv_beta);
     } else {
       sigma = sdf_or_density;
+      s.neg |= sigma < T(0);  // lanes past n hold 0
     }
     ntau[j] = sigma * (planes.neg_dt[static_cast<size_t>(d0 + j)] * rn);
   }
@@ -316,6 +319,10 @@ void block_of_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>&
       T* wp = out.weights->ptr(b, d0 + j, h, w0);
       std::fill(wp, wp + n, T(0));
     }
+    if constexpr (!kSdfMode) {  // the check of the density still sees every sample
+      for (int j = 0; j < nb; ++j)
+        state.neg |= simd::load_n<false>(in.field.ptr(b, d0 + j, h, w0), n) < T(0);
+    }
     return;
   }
   if (n < N) {
@@ -328,12 +335,14 @@ void block_of_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>&
   }
 }
 
+// Returns whether a density (density mode) was negative: the caller raises.
 template <typename T, bool kSdfMode, int kK>
-void forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
+bool forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
   using V = simd::Vec<T>;
   constexpr int N = simd::kLanes<T>;
   const int64_t G = (in.W + N - 1) / N;        // groups per row
   const int64_t Ka = std::max<int64_t>(in.K, 1);  // value sums per group (storage)
+  std::vector<char> negative_rows(static_cast<size_t>(in.B * in.H), 0);
   parallel_for(in.B * in.H, num_threads, [&](int64_t row) {
     const int64_t b = row / in.H, h = row % in.H;
     const Planes<T> planes(in, b);
@@ -349,6 +358,7 @@ void forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
       const int n = static_cast<int>(std::min<int64_t>(N, in.W - w0));
       const GroupState<T>& s = state[static_cast<size_t>(g)];
       const V* acc_g = acc.data() + g * Ka;
+      if (simd::any(s.neg)) negative_rows[static_cast<size_t>(row)] = 1;
       if (n < N) {
         finish_group<T, kK, false>(in, out, b, h, w0, n, s, acc_g);
       } else {
@@ -356,17 +366,14 @@ void forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
       }
     }
   });
+  return std::find(negative_rows.begin(), negative_rows.end(), 1) != negative_rows.end();
 }
 
 template <typename T, bool kSdfMode>
-void forward_dispatch(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
-  if (in.K == 3) {
-    forward_impl<T, kSdfMode, 3>(in, out, num_threads);
-  } else if (in.K == 0) {
-    forward_impl<T, kSdfMode, 0>(in, out, num_threads);
-  } else {
-    forward_impl<T, kSdfMode, -1>(in, out, num_threads);
-  }
+bool forward_dispatch(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
+  if (in.K == 3) return forward_impl<T, kSdfMode, 3>(in, out, num_threads);
+  if (in.K == 0) return forward_impl<T, kSdfMode, 0>(in, out, num_threads);
+  return forward_impl<T, kSdfMode, -1>(in, out, num_threads);
 }
 
 template <typename T, bool kSdfMode>
@@ -538,7 +545,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
 }
 
 template <typename T>
-void forward_typed(const std::optional<py::array>& values, const py::array& field, int mode,
+bool forward_typed(const std::optional<py::array>& values, const py::array& field, int mode,
                    double beta, const py::array& t, const py::array& ray_norm,
                    const py::array& bg_value, const py::array& bg_depth,
                    const std::optional<py::array>& out_values, const py::array& out_depth,
@@ -566,7 +573,7 @@ void forward_typed(const std::optional<py::array>& values, const py::array& fiel
   const Outputs<T> out{ov ? &*ov : nullptr, od, oo, ow ? &*ow : nullptr, ok, op};
   py::gil_scoped_release release;
   auto impl = in.mode == kSdf ? forward_dispatch<T, true> : forward_dispatch<T, false>;
-  impl(in, out, num_threads);
+  return impl(in, out, num_threads);
 }
 
 template <typename T>
@@ -625,14 +632,15 @@ void bind_volume_render(py::module_& m) {
          const std::optional<py::array>& out_weights, const py::array& out_kstop,
          const py::array& out_pstop, int num_threads) {
         auto f = is_double(field) ? forward_typed<double> : forward_typed<float>;
-        f(values, field, mode, beta, t, ray_norm, bg_value, bg_depth, out_values, out_depth,
-          out_opacity, out_weights, out_kstop, out_pstop, num_threads);
+        return f(values, field, mode, beta, t, ray_norm, bg_value, bg_depth, out_values,
+                 out_depth, out_opacity, out_weights, out_kstop, out_pstop, num_threads);
       },
       py::arg("values"), py::arg("field"), py::arg("mode"), py::arg("beta"), py::arg("t"),
       py::arg("ray_norm"), py::arg("bg_value"), py::arg("bg_depth"), py::arg("out_values"),
       py::arg("out_depth"), py::arg("out_opacity"), py::arg("out_weights"), py::arg("out_kstop"),
       py::arg("out_pstop"), py::arg("num_threads"),
-      "Fused volume rendering forward (see csrc/volume_render/volume_render.h).");
+      "Fused volume rendering forward (see csrc/volume_render/volume_render.h); returns\n"
+      "whether a density was negative (density mode; an invalid input the caller rejects).");
   m.def(
       "volume_render_backward",
       [](const std::optional<py::array>& values, const py::array& field, int mode, double beta,

@@ -118,8 +118,11 @@ def _fused_forward(values: Optional[Tensor], field: Tensor, sdf_mode: bool, beta
     if backend == "triton":
         from mononerd.ops.triton import volume_render as tri
 
-        return tri.forward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth,
-                           return_weights, cutoff)
+        *outputs, negative = tri.forward(values, field, sdf_mode, beta, t, ray_norm, bg_value,
+                                         bg_depth, return_weights, cutoff)
+        if not sdf_mode and bool(negative.any()):  # a host sync, in density mode only
+            _negative_density(field)
+        return tuple(outputs)
     B, D, H, W = field.shape
     K = values.shape[1] if values is not None else 0
     out_v = field.new_empty((B, K, H, W))
@@ -129,12 +132,19 @@ def _fused_forward(values: Optional[Tensor], field: Tensor, sdf_mode: bool, beta
     kstop = torch.empty((B, H, W), dtype=torch.int32)
     pstop = torch.empty((B, H, W), dtype=torch.float64)
     a = _ext.as_array
-    _ext.ext().volume_render_forward(
+    negative = _ext.ext().volume_render_forward(
         a(values), a(field), 0 if sdf_mode else 1, float(beta) if sdf_mode else 1.0, a(t),
         a(ray_norm), a(bg_value), a(bg_depth), a(out_v) if K > 0 else None, a(depth),
         a(opacity), a(weights) if return_weights else None, a(kstop), a(pstop),
         _ext.num_threads())
+    if negative:
+        _negative_density(field)
     return out_v, depth, opacity, weights, kstop, pstop
+
+
+def _negative_density(density: Tensor):
+    raise ValueError(f"{_OP}: density must be >= 0, got a minimum of "
+                     f"{float(density.detach().min()):g}")
 
 
 @_fused_forward.register_fake
@@ -250,7 +260,7 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     # skipped while torch.compile traces (the values are not known then).
     checkable = device.type != "meta" and not torch.compiler.is_compiling()
     if checkable:
-        _check_values(t, ray_norm, density)
+        _check_values(t, ray_norm)
     K = 0
     if values is not None:
         values = check_tensor(_OP, "values", values, 5, "[B, K, D, H, W]", dtype=dtype,
@@ -292,16 +302,14 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     return values, t, ray_norm, field, sdf is not None, beta, bg, bgd, resolved
 
 
-def _check_values(t: Tensor, ray_norm: Tensor, density: Optional[Tensor]) -> None:
-    """The value checks of the arguments (not of beta): one reduction over each of t
-    [B, D+1], ray_norm [B, H, W] and density [B, D, H, W] with a host sync each."""
+def _check_values(t: Tensor, ray_norm: Tensor) -> None:
+    """The value checks of t and ray_norm: one reduction over each with a host sync.
+    (The fused kernels check the density as they read it; the torch backend in
+    ``volume_render``.)"""
     if t.shape[1] > 1 and not bool((t[:, 1:] >= t[:, :-1]).all()):
         raise ValueError(f"{_OP}: t must be non-decreasing along each row (and not NaN)")
     if not bool((ray_norm >= 0).all()):
         raise ValueError(f"{_OP}: ray_norm must be >= 0 (and not NaN)")
-    if density is not None and bool((density < 0).any()):
-        raise ValueError(f"{_OP}: density must be >= 0, got a minimum of "
-                         f"{float(density.detach().min()):g}")
 
 
 def _background(bg_value, K, dtype, device) -> Tensor:
@@ -360,9 +368,10 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     constants. All inputs share one dtype (float32 or float64) and device.
 
     Raises ValueError for a decreasing or NaN ``t``, a negative or NaN ``ray_norm``, a
-    negative ``density`` or a too small ``beta``. These value checks (one reduction
-    over each of t, ray_norm and density, each with a host sync) are skipped while
-    ``torch.compile`` traces.
+    negative ``density`` or a too small ``beta``. The fused kernels find a negative
+    density while they read it (triton then syncs with the host once, in density mode);
+    the other checks, and the density check of the torch backend, are torch reductions
+    with a host sync each, skipped while ``torch.compile`` traces.
     """
     if not isinstance(return_weights, bool):
         raise TypeError(f"{_OP}: return_weights must be a bool")
@@ -372,6 +381,9 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     if field.numel() == 0:  # no ray (B, H or W = 0): the reference returns the empty outputs
         be = "torch"
     if be == "torch":
+        if not sdf_mode and not torch.compiler.is_compiling() and field.device.type != "meta" \
+                and bool((field < 0).any()):
+            _negative_density(field)
         sigma = sdf_to_density(field, beta) if sdf_mode else field
         return volume_render_reference(values, t, ray_norm, sigma, bg, bgd, return_weights)
     if be == "triton":

@@ -682,9 +682,28 @@ def _call(**overrides):
     (dict(bg_depth=True), TypeError, r"bg_depth must be a float"),
 ])
 @pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter on bad inputs
 def test_bad_input(overrides, exc, match, backend):
     with pytest.raises(exc, match=match):
         _call(**{"backend": backend, **overrides})
+
+
+@pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
+@pytest.mark.parametrize("where", ["first", "behind_opaque"])
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter on bad inputs
+def test_negative_density_is_rejected(backend, where):
+    """The fused kernels check the density as they read it, also in the planes they skip
+    once every ray of a pixel group is opaque (cpp); the torch backend checks it apart."""
+    dev = device_for(backend)
+    case = make_case(B=1, K=2, D=20, H=2, W=20, device=dev)
+    density = torch.full_like(case["sdf"], 1e30 if where == "behind_opaque" else 0.5)
+    idx = (0, 0, 1, 3) if where == "first" else (0, 17, 1, 19)
+    density[idx] = -2.0
+    with pytest.raises(ValueError, match=r"density must be >= 0, got a minimum of -2"):
+        volume_render(case["values"], case["t"], case["ray_norm"], density=density,
+                      backend=backend)
+    density[idx] = 0.0
+    volume_render(case["values"], case["t"], case["ray_norm"], density=density, backend=backend)
 
 
 def test_density_with_beta_is_rejected():

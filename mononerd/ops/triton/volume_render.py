@@ -52,7 +52,7 @@ def _pixel_block(rn_ptr, beta_ptr, HW, K, BK: tl.constexpr, BLOCK: tl.constexpr)
 
 @triton.jit
 def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_ptr,
-                   out_v_ptr, out_d_ptr, out_o_ptr, out_w_ptr, kstop_ptr, pstop_ptr,
+                   out_v_ptr, out_d_ptr, out_o_ptr, out_w_ptr, kstop_ptr, pstop_ptr, neg_ptr,
                    HW, K, D: tl.constexpr, CUTOFF: tl.constexpr, SDF: tl.constexpr,
                    HAS_V: tl.constexpr, WRITE_W: tl.constexpr, BK: tl.constexpr,
                    BLOCK: tl.constexpr):
@@ -68,6 +68,7 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     pst = tl.zeros([BLOCK], rn.dtype)
     pst_lo = tl.zeros([BLOCK], rn.dtype)
     kst = tl.full([BLOCK], 0, tl.int32) + D
+    neg = tl.zeros([BLOCK], tl.int32)  # a negative density (invalid input) was seen
     for d in range(0, D):
         t0 = tl.load(t_ptr + b * (D + 1) + d)
         t1 = tl.load(t_ptr + b * (D + 1) + d + 1)
@@ -76,6 +77,7 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
             sigma, _, _ = _laplace(f, inv_beta)
         else:
             sigma = f
+            neg = neg | (f < 0).to(tl.int32)
         tau = sigma * ((t1 - t0) * rn)
         E = tl.exp(-tau)
         w = trans * _neg_expm1(-tau, E)
@@ -105,6 +107,7 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     p_hi = tl.where(kst == D, P, pst).to(tl.float64)
     p_lo = tl.where(kst == D, Pc, pst_lo).to(tl.float64)
     tl.store(pstop_ptr + b * HW + offs, p_hi + p_lo, mask=mask)
+    tl.store(neg_ptr + b * tl.num_programs(0) + pid, tl.max(neg, axis=0))
     if HAS_V:
         bgv = tl.load(bgv_ptr + ch, mask=cmask, other=0.0)
         res = acc + (1.0 - opac)[None, :] * bgv[:, None]
@@ -199,7 +202,9 @@ def _block(hw: int) -> int:
 
 def forward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, return_weights,
             cutoff):
-    """Launch the forward kernel; returns (values_out, depth, opacity, weights, kstop, pstop)."""
+    """Launch the forward kernel; returns (values_out, depth, opacity, weights, kstop, pstop,
+    negative): ``negative`` is an int32 tensor, nonzero where a program saw a negative
+    density (density mode)."""
     B, D, H, W = field.shape
     K = values.shape[1] if values is not None else 0
     HW = H * W
@@ -211,17 +216,19 @@ def forward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, retu
     kstop = torch.empty((B, H, W), device=dev, dtype=torch.int32)
     pstop = torch.empty((B, H, W), device=dev, dtype=torch.float64)
     if B * HW == 0:
-        return out_v, depth.zero_(), opacity.zero_(), weights, kstop.fill_(D), pstop.zero_()
+        return (out_v, depth.zero_(), opacity.zero_(), weights, kstop.fill_(D), pstop.zero_(),
+                torch.zeros(1, device=dev, dtype=torch.int32))
     BLOCK = _block(HW)
     grid = (triton.cdiv(HW, BLOCK), B)
+    negative = torch.empty(grid[0] * B, device=dev, dtype=torch.int32)
     dummy = field
     _vr_fwd_kernel[grid](
         values if values is not None else dummy, field, beta, t, ray_norm,
         bg_value if K > 0 else dummy, bg_depth, out_v if K > 0 else dummy, depth, opacity,
-        weights if return_weights else dummy, kstop, pstop, HW, K, D,
+        weights if return_weights else dummy, kstop, pstop, negative, HW, K, D,
         CUTOFF=cutoff, SDF=sdf_mode, HAS_V=K > 0, WRITE_W=return_weights,
         BK=max(1, triton.next_power_of_2(max(K, 1))), BLOCK=BLOCK)
-    return out_v, depth, opacity, weights, kstop, pstop
+    return out_v, depth, opacity, weights, kstop, pstop, negative
 
 
 def backward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, kstop, pstop,
