@@ -273,10 +273,10 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
                              f"{tuple(values.shape)}")
     if sdf is not None:
         if not isinstance(beta, torch.Tensor):
-            raise TypeError(f"{_OP}: beta must be a 0-dim tensor > 0 (with sdf), got "
+            raise TypeError(f"{_OP}: beta must be a 0-dim tensor (with sdf), got "
                             f"{type(beta).__name__}")
         if beta.dim() != 0 or not beta.is_floating_point():
-            raise ValueError(f"{_OP}: beta must be a 0-dim floating tensor > 0, got shape "
+            raise ValueError(f"{_OP}: beta must be a 0-dim floating tensor, got shape "
                              f"{tuple(beta.shape)} and dtype {beta.dtype}")
         if beta.device.type == "meta" and device.type != "meta":
             raise ValueError(f"{_OP}: beta must hold a value (like {like}, on device "
@@ -352,7 +352,6 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
             dtype of ``sdf`` it must be >= ``BETA_MIN[dtype]`` (1e-18 for float32,
             1e-150 for float64), so that 1/beta^2 is finite.
         density: [B, D, H, W] >= 0 volume density sigma.
-
         bg_value: background value (float or [K] tensor, a constant); None: no
             background term.
         bg_depth: background depth; None: the far bound t[:, D]; 0.0 disables it.
