@@ -11,7 +11,6 @@
 #include <pybind11/stl.h>
 
 #include <algorithm>
-#include <cmath>
 #include <limits>
 #include <optional>
 #include <string>
@@ -47,9 +46,11 @@ inline Laplace<V> laplace_density(V s, S inv_beta) {
   // sigma = g(s/beta)/beta  =>  d sigma / d beta = -(sigma + s dsigma/ds) / beta,
   // which for s > 0 is -(ce / beta) (1 - s / beta): factored, it has no
   // cancellation near s = beta; for s <= 0 both terms are >= 0.
-  // Explicit fmas: the same rounding whether or not the compiler contracts (for
-  // s > 0 near beta, 1 - s / beta cancels).
-  const V inner = s > S(0) ? ce * std::fma(-s, inv_beta, S(1)) : std::fma(s, dsds, sigma);
+  // For s > 0 near beta, 1 - s / beta cancels: formed in double, where the product
+  // of two floats is exact, so that its rounding does not depend on FMA contraction.
+  const V one_minus =
+      static_cast<V>(1.0 - static_cast<double>(s) * static_cast<double>(inv_beta));
+  const V inner = s > S(0) ? ce * one_minus : sigma + s * dsds;
   const V dsdb = -inner * inv_beta;
   return {sigma, dsds, dsdb};
 }

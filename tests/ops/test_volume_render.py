@@ -211,10 +211,10 @@ def test_small_shapes(backend, shape):
 ])
 def test_cpp_beta_gradient_accuracy(params):
     """dL/dbeta sums terms of both signs over every sample, so it magnifies the rounding
-    of dL/dtau = T (e - R), a difference of close numbers. The kernel forms e and R in
-    double and 1 - s / beta with an explicit fma: then these cases (found by a random
-    search) meet the property test's bound with or without FMA contraction; with e and R
-    in float they missed it in both builds (errors 1.0e-5 to 1.5e-5)."""
+    of dL/dtau = T (e - R), a difference of close numbers. The kernel forms e, R and
+    1 - s / beta in double: then these cases (found by a random search) meet the property
+    test's bound with or without FMA contraction (-ffp-contract=off); with them in float
+    they missed it in both builds (errors 1.0e-5 to 1.4e-5)."""
     case = make_case(**params)
     _, grads = render_and_grad(case, "cpp")
     _, ref32 = render_and_grad(case, "torch")
