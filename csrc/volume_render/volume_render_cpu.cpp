@@ -13,6 +13,7 @@
 #include <algorithm>
 #include <limits>
 #include <optional>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -45,7 +46,11 @@ inline Laplace<V> laplace_density(V s, S inv_beta) {
   // sigma = g(s/beta)/beta  =>  d sigma / d beta = -(sigma + s dsigma/ds) / beta,
   // which for s > 0 is -(ce / beta) (1 - s / beta): factored, it has no
   // cancellation near s = beta; for s <= 0 both terms are >= 0.
-  const V inner = s > S(0) ? ce * (S(1) - s * inv_beta) : sigma + s * dsds;
+  // For s > 0 near beta, 1 - s / beta cancels: formed in double, where the product
+  // of two floats is exact, so that its rounding does not depend on FMA contraction.
+  const V one_minus =
+      static_cast<V>(1.0 - static_cast<double>(s) * static_cast<double>(inv_beta));
+  const V inner = s > S(0) ? ce * one_minus : sigma + s * dsds;
   const V dsdb = -inner * inv_beta;
   return {sigma, dsds, dsdb};
 }
@@ -109,6 +114,11 @@ Inputs<T> make_inputs(const std::optional<py::array>& values, const py::array& f
   if (mode != kSdf && mode != kDensity) throw std::invalid_argument("mode: expected 0 or 1");
   in.mode = mode;
   in.beta = static_cast<T>(beta);
+  if (mode == kSdf && !(in.beta >= static_cast<T>(BetaMin<T>::value)))
+    throw std::invalid_argument(std::string("beta: must be >= ") +
+                                (std::is_same_v<T, float> ? "1e-18 for float32"
+                                                          : "1e-150 for float64") +
+                                " (SDF mode)");
   in.t = view<const T, 2>(t, "t");
   check_dim(in.t, 0, in.B, "t");
   check_dim(in.t, 1, in.D + 1, "t");
@@ -190,6 +200,7 @@ struct GroupState {
   simd::Vec<T> Tr;        // transmittance
   simd::Mask<T> live;     // all ones while P <= CUTOFF
   simd::Mask<T> kst;      // live planes so far: kstop at the end
+  simd::Mask<T> neg;      // a negative density was seen (density mode; invalid input)
 
   static GroupState start() {
     GroupState s;
@@ -197,6 +208,7 @@ struct GroupState {
     s.Tr = simd::splat<T>(1);
     s.live = simd::splat_int<T>(-1);
     s.kst = simd::Mask<T>{};
+    s.neg = simd::Mask<T>{};
     return s;
   }
 };
@@ -243,6 +255,7 @@ inline void march_block(const Inputs<T>& in, const Outputs<T>& out, const Planes
       sigma = laplace_sigma(sdf_or_density, inv_beta);
     } else {
       sigma = sdf_or_density;
+      s.neg |= sigma < T(0);  // lanes past n hold 0
     }
     ntau[j] = sigma * (planes.neg_dt[static_cast<size_t>(d0 + j)] * rn);
   }
@@ -259,7 +272,9 @@ inline void march_block(const Inputs<T>& in, const Outputs<T>& out, const Planes
     const V Pn = s.P - ntau[j];
     const V bb = Pn - s.P;
     const V err = (s.P - (Pn - bb)) - (ntau[j] + bb);
-    s.live &= ~(Pn > cutoff);
+    // A NaN tau (a NaN sdf or density) stops the ray here as the cutoff does: P
+    // freezes at the finite P_k, which the backward replays from (see below).
+    s.live &= Pn <= cutoff;
     s.kst -= s.live;
     s.P -= vmath::bit_cast<V>(vmath::bit_cast<M>(ntau[j]) & s.live);  // Pn while live
     s.Pc += vmath::bit_cast<V>(vmath::bit_cast<M>(err) & s.live);
@@ -305,6 +320,10 @@ void block_of_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>&
       T* wp = out.weights->ptr(b, d0 + j, h, w0);
       std::fill(wp, wp + n, T(0));
     }
+    if constexpr (!kSdfMode) {  // the check of the density still sees every sample
+      for (int j = 0; j < nb; ++j)
+        state.neg |= simd::load_n<false>(in.field.ptr(b, d0 + j, h, w0), n) < T(0);
+    }
     return;
   }
   if (n < N) {
@@ -317,12 +336,14 @@ void block_of_group(const Inputs<T>& in, const Outputs<T>& out, const Planes<T>&
   }
 }
 
+// Returns whether a density (density mode) was negative: the caller raises.
 template <typename T, bool kSdfMode, int kK>
-void forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
+bool forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
   using V = simd::Vec<T>;
   constexpr int N = simd::kLanes<T>;
   const int64_t G = (in.W + N - 1) / N;        // groups per row
   const int64_t Ka = std::max<int64_t>(in.K, 1);  // value sums per group (storage)
+  std::vector<char> negative_rows(static_cast<size_t>(in.B * in.H), 0);
   parallel_for(in.B * in.H, num_threads, [&](int64_t row) {
     const int64_t b = row / in.H, h = row % in.H;
     const Planes<T> planes(in, b);
@@ -338,6 +359,7 @@ void forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
       const int n = static_cast<int>(std::min<int64_t>(N, in.W - w0));
       const GroupState<T>& s = state[static_cast<size_t>(g)];
       const V* acc_g = acc.data() + g * Ka;
+      if (simd::any(s.neg)) negative_rows[static_cast<size_t>(row)] = 1;
       if (n < N) {
         finish_group<T, kK, false>(in, out, b, h, w0, n, s, acc_g);
       } else {
@@ -345,17 +367,14 @@ void forward_impl(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
       }
     }
   });
+  return std::find(negative_rows.begin(), negative_rows.end(), 1) != negative_rows.end();
 }
 
 template <typename T, bool kSdfMode>
-void forward_dispatch(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
-  if (in.K == 3) {
-    forward_impl<T, kSdfMode, 3>(in, out, num_threads);
-  } else if (in.K == 0) {
-    forward_impl<T, kSdfMode, 0>(in, out, num_threads);
-  } else {
-    forward_impl<T, kSdfMode, -1>(in, out, num_threads);
-  }
+bool forward_dispatch(const Inputs<T>& in, const Outputs<T>& out, int num_threads) {
+  if (in.K == 3) return forward_impl<T, kSdfMode, 3>(in, out, num_threads);
+  if (in.K == 0) return forward_impl<T, kSdfMode, 0>(in, out, num_threads);
+  return forward_impl<T, kSdfMode, -1>(in, out, num_threads);
 }
 
 template <typename T, bool kSdfMode>
@@ -375,8 +394,18 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
     // forward's compensated sum, without double arithmetic in the loop).
     alignas(64) T run[kTile], run_lo[kTile];
     alignas(64) double gbeta[kTile];  // dL/dbeta sums terms of both signs: keep double
-    alignas(64) T R[kTile], Tn[kTile], e[kTile], gOt[kTile], gD[kTile], rn[kTile], wk[kTile];
+    // e_k, R_{k+1} and the constant part of e in double: dL/dtau_k = T_{k+1} (e_k -
+    // R_{k+1}) is a difference of close numbers, which magnifies every rounding of
+    // them, so in float the sdf and (more so: a sum over all samples of both signs)
+    // the beta gradients would depend on the compiler's FMA contraction. Each float
+    // x float product is exact in double.
+    alignas(64) double R[kTile], e[kTile], gOt[kTile];
+    alignas(64) T Tn[kTile], gD[kTile], rn[kTile], wk[kTile];
     alignas(64) int32_t kst[kTile];
+    // T_k for the samples behind a ray's stop index: 0 when the ray stopped at the
+    // cutoff (they get exactly zero gradient), NaN when it stopped at a NaN tau
+    // (the reference's weights are NaN from there on, and so are its gradients).
+    alignas(64) T behind[kTile];
     double row_beta = 0.0;
     for (int64_t w0 = 0; w0 < W; w0 += kTile) {
       const int64_t n = std::min(kTile, W - w0);
@@ -388,20 +417,32 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
       const double* psp = pstop.ptr(b, h, w0);
       for (int64_t w = 0; w < n; ++w) {
         gD[w] = gdp[w];
-        gOt[w] = gop[w] - gdp[w] * bgd;
+        gOt[w] = static_cast<double>(gop[w]) - static_cast<double>(gdp[w]) * bgd;
         rn[w] = rnp[w];
         kst[w] = ksp[w];
         run[w] = static_cast<T>(psp[w]);
         run_lo[w] = static_cast<T>(psp[w] - static_cast<double>(run[w]));
-        R[w] = T(0);
-        // T_D: nonzero only when the ray never reached the cutoff.
-        Tn[w] = kst[w] == static_cast<int32_t>(D) ? static_cast<T>(vmath::exp(-psp[w])) : T(0);
+        R[w] = 0.0;
+        behind[w] = T(0);
+        if (kst[w] < static_cast<int32_t>(D)) {
+          // Did the forward stop this ray at a NaN tau rather than at the cutoff?
+          const int64_t k = kst[w];
+          T sigma = *in.field.ptr(b, k, h, w0 + w);
+          if constexpr (kSdfMode) sigma = laplace_density(sigma, inv_beta).sigma;
+          const T tau = sigma * ((in.t(b, k + 1) - in.t(b, k)) * rn[w]);
+          if (tau != tau) behind[w] = std::numeric_limits<T>::quiet_NaN();
+        }
+        // T_D: nonzero only when the ray never stopped.
+        Tn[w] = kst[w] == static_cast<int32_t>(D) ? static_cast<T>(vmath::exp(-psp[w]))
+                                                  : behind[w];
         gbeta[w] = 0.0;
       }
       // Samples beyond every ray's stop index get exactly zero gradient (their
-      // transmittance is below the cutoff): start the replay at the last one.
+      // transmittance is below the cutoff): start the replay at the last one. A
+      // ray stopped by a NaN needs NaN gradients there: the replay covers all planes.
       int32_t kmax = 0;
-      for (int64_t w = 0; w < n; ++w) kmax = std::max(kmax, kst[w]);
+      for (int64_t w = 0; w < n; ++w)
+        kmax = std::max(kmax, behind[w] != T(0) ? static_cast<int32_t>(D) : kst[w]);
       const int64_t d_last = std::min<int64_t>(kmax, D - 1);
       for (int64_t d = D - 1; d > d_last; --d) {
         T* gf = grad_field.ptr(b, d, h, w0);
@@ -419,7 +460,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
         T* dst = gv.data() + c * kTile;
         for (int64_t w = 0; w < n; ++w) {
           dst[w] = g[w];
-          gOt[w] -= g[w] * bg;
+          gOt[w] -= static_cast<double>(g[w]) * bg;
         }
       }
       for (int64_t d = d_last; d >= 0; --d) {
@@ -439,15 +480,15 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
         const T dt = t1 - t0, mid = T(0.5) * (t0 + t1);
         // e_k = dL/dw_k: everything the weight of this sample feeds.
         const T* gw = g_weights ? g_weights->ptr(b, d, h, w0) : nullptr;
-        for (int64_t w = 0; w < n; ++w) e[w] = gOt[w] + gD[w] * mid;
+        for (int64_t w = 0; w < n; ++w) e[w] = gOt[w] + static_cast<double>(gD[w]) * mid;
         if (gw) {
-          for (int64_t w = 0; w < n; ++w) e[w] += gw[w];
+          for (int64_t w = 0; w < n; ++w) e[w] += static_cast<double>(gw[w]);
         }
         for (int64_t c = 0; c < Kg; ++c) {
           const T* v = in.values->ptr(b, c, d, h, w0);
           const T* g = gv.data() + c * kTile;
 #pragma omp simd
-          for (int64_t w = 0; w < n; ++w) e[w] += g[w] * v[w];
+          for (int64_t w = 0; w < n; ++w) e[w] += static_cast<double>(g[w]) * v[w];
         }
         const T* f = in.field.ptr(b, d, h, w0);
         T* gf = grad_field.ptr(b, d, h, w0);
@@ -471,16 +512,16 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
           const T p_lo = at_stop ? run_lo[w] : run_lo[w] + err;
           // exp(-hi - lo) = exp(-hi) (1 - lo) to first order (|lo| <= ulp(hi)).
           const T Tex =
-              active ? attenuation<kSdfMode>(-p_hi).exp * (T(1) - p_lo) : T(0);
+              active ? attenuation<kSdfMode>(-p_hi).exp * (T(1) - p_lo) : behind[w];
           run[w] = active ? p_hi : run[w];
           run_lo[w] = active ? p_lo : run_lo[w];
-          const T gtau = Tn[w] * (e[w] - R[w]);
-          R[w] = alpha * e[w] + E * R[w];
+          const double gtau = static_cast<double>(Tn[w]) * (e[w] - R[w]);
+          R[w] = static_cast<double>(alpha) * e[w] + static_cast<double>(E) * R[w];
           Tn[w] = Tex;
           wk[w] = Tex * alpha;
-          const T gsigma = gtau * scale;
-          gf[w] = gsigma * L.dsigma_ds;
-          gbeta[w] += static_cast<double>(gsigma * L.dsigma_dbeta);
+          const double gsigma = gtau * static_cast<double>(scale);
+          gf[w] = static_cast<T>(gsigma * static_cast<double>(L.dsigma_ds));
+          gbeta[w] += gsigma * static_cast<double>(L.dsigma_dbeta);
         }
         if (grad_values) {
           for (int64_t c = 0; c < K; ++c) {
@@ -505,7 +546,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
 }
 
 template <typename T>
-void forward_typed(const std::optional<py::array>& values, const py::array& field, int mode,
+bool forward_typed(const std::optional<py::array>& values, const py::array& field, int mode,
                    double beta, const py::array& t, const py::array& ray_norm,
                    const py::array& bg_value, const py::array& bg_depth,
                    const std::optional<py::array>& out_values, const py::array& out_depth,
@@ -533,7 +574,7 @@ void forward_typed(const std::optional<py::array>& values, const py::array& fiel
   const Outputs<T> out{ov ? &*ov : nullptr, od, oo, ow ? &*ow : nullptr, ok, op};
   py::gil_scoped_release release;
   auto impl = in.mode == kSdf ? forward_dispatch<T, true> : forward_dispatch<T, false>;
-  impl(in, out, num_threads);
+  return impl(in, out, num_threads);
 }
 
 template <typename T>
@@ -592,14 +633,15 @@ void bind_volume_render(py::module_& m) {
          const std::optional<py::array>& out_weights, const py::array& out_kstop,
          const py::array& out_pstop, int num_threads) {
         auto f = is_double(field) ? forward_typed<double> : forward_typed<float>;
-        f(values, field, mode, beta, t, ray_norm, bg_value, bg_depth, out_values, out_depth,
-          out_opacity, out_weights, out_kstop, out_pstop, num_threads);
+        return f(values, field, mode, beta, t, ray_norm, bg_value, bg_depth, out_values,
+                 out_depth, out_opacity, out_weights, out_kstop, out_pstop, num_threads);
       },
       py::arg("values"), py::arg("field"), py::arg("mode"), py::arg("beta"), py::arg("t"),
       py::arg("ray_norm"), py::arg("bg_value"), py::arg("bg_depth"), py::arg("out_values"),
       py::arg("out_depth"), py::arg("out_opacity"), py::arg("out_weights"), py::arg("out_kstop"),
       py::arg("out_pstop"), py::arg("num_threads"),
-      "Fused volume rendering forward (see csrc/volume_render/volume_render.h).");
+      "Fused volume rendering forward (see csrc/volume_render/volume_render.h); returns\n"
+      "whether a density was negative (density mode; an invalid input the caller rejects).");
   m.def(
       "volume_render_backward",
       [](const std::optional<py::array>& values, const py::array& field, int mode, double beta,

@@ -40,7 +40,12 @@ from mononerd.ops import _ext
 from mononerd.ops._checks import check_dims, check_tensor, unit_last_stride
 
 _OP = "volume_render"
-_CUTOFF = {torch.float32: 87.0, torch.float64: 708.0}  # see csrc/volume_render/volume_render.h
+# Constants of csrc/volume_render/volume_render.h (exported by the C++ module as
+# volume_render_cutoff / volume_render_beta_min; a test checks that they agree).
+# _CUTOFF: the log-transmittance where a ray stops (exp underflows below it).
+_CUTOFF = {torch.float32: 87.0, torch.float64: 708.0}
+# BETA_MIN: the smallest beta accepted, in the compute dtype: 1/beta^2 stays finite.
+BETA_MIN = {torch.float32: 1e-18, torch.float64: 1e-150}
 
 
 class RenderOutput(NamedTuple):
@@ -113,8 +118,11 @@ def _fused_forward(values: Optional[Tensor], field: Tensor, sdf_mode: bool, beta
     if backend == "triton":
         from mononerd.ops.triton import volume_render as tri
 
-        return tri.forward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth,
-                           return_weights, cutoff)
+        *outputs, negative = tri.forward(values, field, sdf_mode, beta, t, ray_norm, bg_value,
+                                         bg_depth, return_weights, cutoff)
+        if not sdf_mode and bool(negative.any()):  # a host sync, in density mode only
+            _negative_density(field)
+        return tuple(outputs)
     B, D, H, W = field.shape
     K = values.shape[1] if values is not None else 0
     out_v = field.new_empty((B, K, H, W))
@@ -124,12 +132,19 @@ def _fused_forward(values: Optional[Tensor], field: Tensor, sdf_mode: bool, beta
     kstop = torch.empty((B, H, W), dtype=torch.int32)
     pstop = torch.empty((B, H, W), dtype=torch.float64)
     a = _ext.as_array
-    _ext.ext().volume_render_forward(
+    negative = _ext.ext().volume_render_forward(
         a(values), a(field), 0 if sdf_mode else 1, float(beta) if sdf_mode else 1.0, a(t),
         a(ray_norm), a(bg_value), a(bg_depth), a(out_v) if K > 0 else None, a(depth),
         a(opacity), a(weights) if return_weights else None, a(kstop), a(pstop),
         _ext.num_threads())
+    if negative:
+        _negative_density(field)
     return out_v, depth, opacity, weights, kstop, pstop
+
+
+def _negative_density(density: Tensor):
+    raise ValueError(f"{_OP}: density must be >= 0, got a minimum of "
+                     f"{float(density.detach().min()):g}")
 
 
 @_fused_forward.register_fake
@@ -198,10 +213,16 @@ def _backward(ctx, g_values, g_depth, g_opacity, g_weights, _g_kstop, _g_pstop):
     need_v = ctx.needs_input_grad[0]
     has_gv = ctx.has_values and g_values is not None and g_values.numel() > 0
     gw = g_weights if ctx.return_weights and g_weights is not None else None
+    g_opacity = _pixel_grad(g_opacity, field)
+    if gw is not None and gw.numel() > 0 and all(st == 0 for st in gw.stride()):
+        # One value for every weight (weights.sum() in the loss: an expanded scalar).
+        # Every dL/dw_k gains it, as from the opacity (= sum_k w_k): fold it into the
+        # opacity gradient instead of copying it out to [B, D, H, W].
+        g_opacity = g_opacity + gw.as_strided((), (), gw.storage_offset())
+        gw = None
     grad_v, grad_f, grad_beta = _fused_backward(
         values, field, ctx.sdf_mode, beta, t, ray_norm, bg_value, bg_depth, kstop, pstop,
-        g_values.contiguous() if has_gv else None,
-        _pixel_grad(g_depth, field), _pixel_grad(g_opacity, field),
+        g_values.contiguous() if has_gv else None, _pixel_grad(g_depth, field), g_opacity,
         gw.contiguous() if gw is not None else None, bool(need_v and ctx.has_values),
         ctx.backend)
     if not (need_v and ctx.has_values):
@@ -235,6 +256,11 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     ray_norm = check_tensor(_OP, "ray_norm", ray_norm, 3, "[B, H, W]", dtype=dtype,
                             device=device, like=like)
     check_dims(_OP, "ray_norm", ray_norm, (B, H, W), f"[B, H, W] = [{B}, {H}, {W}]", src)
+    # Value checks: each reads its tensor once and syncs with the host, so they are
+    # skipped while torch.compile traces (the values are not known then).
+    checkable = device.type != "meta" and not torch.compiler.is_compiling()
+    if checkable:
+        _check_values(t, ray_norm)
     K = 0
     if values is not None:
         values = check_tensor(_OP, "values", values, 5, "[B, K, D, H, W]", dtype=dtype,
@@ -247,15 +273,20 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
                              f"{tuple(values.shape)}")
     if sdf is not None:
         if not isinstance(beta, torch.Tensor):
-            raise TypeError(f"{_OP}: beta must be a 0-dim tensor > 0 (with sdf), got "
+            raise TypeError(f"{_OP}: beta must be a 0-dim tensor (with sdf), got "
                             f"{type(beta).__name__}")
         if beta.dim() != 0 or not beta.is_floating_point():
-            raise ValueError(f"{_OP}: beta must be a 0-dim floating tensor > 0, got shape "
+            raise ValueError(f"{_OP}: beta must be a 0-dim floating tensor, got shape "
                              f"{tuple(beta.shape)} and dtype {beta.dtype}")
-        checkable = beta.device.type != "meta" and not torch.compiler.is_compiling()
-        if checkable and not bool(beta.detach() > 0):
-            raise ValueError(f"{_OP}: beta must be > 0, got {float(beta)}")
+        if beta.device.type == "meta" and device.type != "meta":
+            raise ValueError(f"{_OP}: beta must hold a value (like {like}, on device "
+                             f"{device}), got a tensor on the meta device")
         beta = beta.to(device=device, dtype=dtype)
+        # checked after the cast: a float64 beta may round to 0 in float32
+        if checkable and not bool(beta.detach() >= BETA_MIN[dtype]):
+            raise ValueError(f"{_OP}: beta must be >= {BETA_MIN[dtype]:g} in {dtype} (the "
+                             f"dtype of {like}; 1/beta^2 must be finite), got "
+                             f"{float(beta):g} after the cast")
     elif beta is not None:
         raise ValueError(f"{_OP}: beta is only used with sdf; pass density alone")
     else:
@@ -263,7 +294,7 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     bg = _background(bg_value, K, dtype, device)
     if bg_depth is None:
         bgd = t[:, D]
-    elif isinstance(bg_depth, (int, float)):
+    elif isinstance(bg_depth, (int, float)) and not isinstance(bg_depth, bool):
         bgd = torch.full((B,), float(bg_depth), dtype=dtype, device=device)
     else:
         raise TypeError(f"{_OP}: bg_depth must be a float or None, got {type(bg_depth).__name__}")
@@ -271,9 +302,23 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     return values, t, ray_norm, field, sdf is not None, beta, bg, bgd, resolved
 
 
+def _check_values(t: Tensor, ray_norm: Tensor) -> None:
+    """The value checks of t and ray_norm: one reduction over each with a host sync.
+    (The fused kernels check the density as they read it; the torch backend in
+    ``volume_render``.)"""
+    if t.shape[1] > 1 and not bool((t[:, 1:] >= t[:, :-1]).all()):
+        raise ValueError(f"{_OP}: t must be non-decreasing along each row (and not NaN)")
+    if not bool((ray_norm >= 0).all()):
+        raise ValueError(f"{_OP}: ray_norm must be >= 0 (and not NaN)")
+
+
 def _background(bg_value, K, dtype, device) -> Tensor:
     if bg_value is None:
         return torch.zeros(K, dtype=dtype, device=device)
+    if isinstance(bg_value, bool) or (isinstance(bg_value, torch.Tensor)
+                                      and not bg_value.is_floating_point()):
+        raise TypeError(f"{_OP}: bg_value must be a float, a floating [K] tensor or None, "
+                        f"got {bg_value!r}")
     if isinstance(bg_value, (int, float)):
         return torch.full((K,), float(bg_value), dtype=dtype, device=device)
     if isinstance(bg_value, torch.Tensor):
@@ -296,11 +341,16 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
 
     Args:
         values: [B, K, D, H, W] per-plane values (RGB: K = 3), or None.
-        t: [B, D+1] increasing plane boundaries (optical-axis depth, metres).
-        ray_norm: [B, H, W] > 0, ||K^-1 [u, v, 1]|| per pixel, so that the ray
+        t: [B, D+1] non-decreasing plane boundaries (optical-axis depth, metres).
+        ray_norm: [B, H, W] >= 0, ||K^-1 [u, v, 1]|| per pixel, so that the ray
             length between planes k and k+1 is delta_k = (t_{k+1} - t_k) * ray_norm.
         sdf: [B, D, H, W] signed distance; needs ``beta``. Exclusive with ``density``.
-        beta: 0-dim tensor > 0 (the effective beta; differentiable).
+            A NaN sdf (or density) gives NaN weights from its plane on, and NaN
+            gradients along that ray except the value gradients of the planes before
+            it, on every backend.
+        beta: 0-dim tensor, the effective beta (differentiable); after the cast to the
+            dtype of ``sdf`` it must be >= ``BETA_MIN[dtype]`` (1e-18 for float32,
+            1e-150 for float64), so that 1/beta^2 is finite.
         density: [B, D, H, W] >= 0 volume density sigma.
         bg_value: background value (float or [K] tensor, a constant); None: no
             background term.
@@ -315,6 +365,12 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     Gradients flow to ``values``, ``sdf`` or ``density``, and ``beta`` (also through
     the returned weights); ``t``, ``ray_norm`` and the background are treated as
     constants. All inputs share one dtype (float32 or float64) and device.
+
+    Raises ValueError for a decreasing or NaN ``t``, a negative or NaN ``ray_norm``, a
+    negative ``density`` or a too small ``beta``. The fused kernels find a negative
+    density while they read it (triton then syncs with the host once, in density mode);
+    the other checks, and the density check of the torch backend, are torch reductions
+    with a host sync each, skipped while ``torch.compile`` traces.
     """
     if not isinstance(return_weights, bool):
         raise TypeError(f"{_OP}: return_weights must be a bool")
@@ -324,6 +380,9 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     if field.numel() == 0:  # no ray (B, H or W = 0): the reference returns the empty outputs
         be = "torch"
     if be == "torch":
+        if not sdf_mode and not torch.compiler.is_compiling() and field.device.type != "meta" \
+                and bool((field < 0).any()):
+            _negative_density(field)
         sigma = sdf_to_density(field, beta) if sdf_mode else field
         return volume_render_reference(values, t, ray_norm, sigma, bg, bgd, return_weights)
     if be == "triton":
