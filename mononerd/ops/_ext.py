@@ -59,6 +59,17 @@ def triton_interpret() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
+def value_checks(device: torch.device) -> bool:
+    """Whether the ops check the values of their inputs (sorted ``t``, ``beta >=
+    BETA_MIN``, no negative density, ...) on ``device``. Such a check reads the data and
+    waits for it on the host, so it runs on CPU tensors and, on an accelerator, only with
+    ``MONONERD_CHECK_VALUES=1`` (a training step on the GPU then has no host sync and can
+    be captured in a CUDA graph); never while ``torch.compile`` traces (no values then)."""
+    if device.type == "meta" or torch.compiler.is_compiling():
+        return False
+    return device.type == "cpu" or os.environ.get("MONONERD_CHECK_VALUES", "0") == "1"
+
+
 def triton_available() -> bool:
     return importlib.util.find_spec("triton") is not None
 

@@ -120,8 +120,8 @@ def _fused_forward(values: Optional[Tensor], field: Tensor, sdf_mode: bool, beta
 
         *outputs, negative = tri.forward(values, field, sdf_mode, beta, t, ray_norm, bg_value,
                                          bg_depth, return_weights, cutoff)
-        if not sdf_mode and bool(negative.any()):  # a host sync, in density mode only
-            _negative_density(field)
+        if not sdf_mode and _ext.value_checks(field.device) and bool(negative.any()):
+            _negative_density(field)  # a host sync, in density mode only
         return tuple(outputs)
     B, D, H, W = field.shape
     K = values.shape[1] if values is not None else 0
@@ -256,9 +256,9 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     ray_norm = check_tensor(_OP, "ray_norm", ray_norm, 3, "[B, H, W]", dtype=dtype,
                             device=device, like=like)
     check_dims(_OP, "ray_norm", ray_norm, (B, H, W), f"[B, H, W] = [{B}, {H}, {W}]", src)
-    # Value checks: each reads its tensor once and syncs with the host, so they are
-    # skipped while torch.compile traces (the values are not known then).
-    checkable = device.type != "meta" and not torch.compiler.is_compiling()
+    # Value checks: each reads its tensor once and syncs with the host, so they run where
+    # _ext.value_checks says (CPU tensors; CUDA on request; never while compiling).
+    checkable = _ext.value_checks(device)
     if checkable:
         _check_values(t, ray_norm)
     K = 0
@@ -370,7 +370,9 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     negative ``density`` or a too small ``beta``. The fused kernels find a negative
     density while they read it (triton then syncs with the host once, in density mode);
     the other checks, and the density check of the torch backend, are torch reductions
-    with a host sync each, skipped while ``torch.compile`` traces.
+    with a host sync each. Being host syncs, these value checks run on CPU tensors and,
+    on CUDA, only with ``MONONERD_CHECK_VALUES=1``; never while ``torch.compile`` traces
+    (:func:`mononerd.ops._ext.value_checks`).
     """
     if not isinstance(return_weights, bool):
         raise TypeError(f"{_OP}: return_weights must be a bool")
@@ -380,8 +382,7 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     if field.numel() == 0:  # no ray (B, H or W = 0): the reference returns the empty outputs
         be = "torch"
     if be == "torch":
-        if not sdf_mode and not torch.compiler.is_compiling() and field.device.type != "meta" \
-                and bool((field < 0).any()):
+        if not sdf_mode and _ext.value_checks(field.device) and bool((field < 0).any()):
             _negative_density(field)
         sigma = sdf_to_density(field, beta) if sdf_mode else field
         return volume_render_reference(values, t, ray_norm, sigma, bg, bgd, return_weights)

@@ -827,3 +827,17 @@ def test_mismatch_errors_name_both_arguments(backend):
         volume_render(None, torch.rand(1, 3), torch.ones(1, 2, 2, dtype=torch.float64),
                       sdf=torch.rand(1, 2, 2, 2, dtype=torch.float64),
                       beta=torch.tensor(0.1), backend=backend)
+
+
+def test_value_checks_run_on_cpu_and_on_request_elsewhere(monkeypatch):
+    """The value checks sync with the host: on for CPU tensors, off on an accelerator
+    unless MONONERD_CHECK_VALUES=1, off for meta tensors."""
+    from mononerd.ops import _ext
+
+    cuda = torch.device("cuda")
+    assert _ext.value_checks(torch.device("cpu"))
+    assert not _ext.value_checks(torch.device("meta"))
+    monkeypatch.delenv("MONONERD_CHECK_VALUES", raising=False)
+    assert not _ext.value_checks(cuda)
+    monkeypatch.setenv("MONONERD_CHECK_VALUES", "1")
+    assert _ext.value_checks(cuda)
