@@ -841,3 +841,34 @@ def test_value_checks_run_on_cpu_and_on_request_elsewhere(monkeypatch):
     assert not _ext.value_checks(cuda)
     monkeypatch.setenv("MONONERD_CHECK_VALUES", "1")
     assert _ext.value_checks(cuda)
+
+
+if TRITON_OK:
+    import triton
+    import triton.language as tl
+
+    from mononerd.ops.triton import volume_render as _tri_vr
+
+    @triton.jit
+    def _offset_probe(rn_ptr, beta_ptr, out_ptr, HW, K, D, BK: tl.constexpr,
+                      BLOCK: tl.constexpr):
+        """Stores, per batch item, the offset of its last element in [B, K, D, HW]."""
+        pid, b, offs, mask, rn, inv_beta, ch, cmask, vmask = _tri_vr._pixel_block(
+            rn_ptr, beta_ptr, HW, K, BK, BLOCK)
+        tl.store(out_ptr + b, _tri_vr._plane(b, K - 1, K, D - 1, D, HW) + (HW - 1))
+
+
+@pytest.mark.skipif(not TRITON_OK, reason="triton not runnable")
+def test_triton_offsets_are_int64_past_2_31():
+    """The kernels' element offsets at a size where B K D H W passes 2^31 (the KITTI
+    frustum with K = 32 from B = 38): the batch index the kernels derive
+    (``_pixel_block``) and the offset helper (``_plane``) give the exact offset of the
+    last element of the last item, computed without allocating such a tensor (one
+    probe program per batch item)."""
+    B, K, D, HW = 38, 32, 72, 80 * 312
+    assert B * K * D * HW > 2**31
+    rn = torch.zeros(B * HW)  # _pixel_block reads the ray norms of BLOCK pixels per item
+    out = torch.zeros(B, dtype=torch.int64)
+    _offset_probe[(1, B)](rn, torch.ones(()), out, HW, K, D, BK=32, BLOCK=16)
+    want = [((b * K + K - 1) * D + D - 1) * HW + HW - 1 for b in range(B)]
+    assert out.tolist() == want

@@ -4,6 +4,16 @@ One program renders BLOCK pixels of one batch item, marching the D planes in
 registers; the backward replays the ray from the far end (see the C++ header
 ``csrc/volume_render/volume_render.h`` for the recursion). Inputs must be
 contiguous. Runs on CUDA tensors, or on CPU tensors under ``TRITON_INTERPRET=1``.
+
+Offsets are int64 (the batch index is widened first, :func:`_plane`), so B K D H W may
+exceed 2^31. D stays a compile-time constant (one compiled kernel per plane count; a
+model uses one): with a runtime loop bound Triton's CPU interpreter, which the tests
+use, fails under NumPy 2 (it converts the bound with ``int()`` of a 1-element array).
+``tl.exp`` is Triton's fast exponential (``ex2.approx`` of ``x log2 e``): in float32
+its relative error grows with |x|, up to about 4e-6 for the transmittance exp(-P) with
+P < 87 (the cutoff), against ~1e-7 for an exactly rounded exp; kept, as the kernels
+are bandwidth-bound, and within the float32 tolerance (1e-5) of the parity tests.
+float64 uses libdevice's accurate exp.
 """
 
 from __future__ import annotations
@@ -11,6 +21,8 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+
+from mononerd.ops.triton import device_guard
 
 
 @triton.jit
@@ -36,10 +48,18 @@ def _laplace(s, inv_beta):
 
 
 @triton.jit
+def _plane(b, c, n, d, D, HW):
+    """Element offset of plane d of channel c of item b in a contiguous [B, n, D, HW]
+    tensor, ((b n + c) D + d) HW, in int64 (b is int64: B K D H W may exceed 2^31)."""
+    return ((b * n + c) * D + d) * HW
+
+
+@triton.jit
 def _pixel_block(rn_ptr, beta_ptr, HW, K, BK: tl.constexpr, BLOCK: tl.constexpr):
-    """This program's pixels (BLOCK of batch item b), their ray norms, 1/beta, channel masks."""
+    """This program's pixels (BLOCK of batch item b, b as int64 so that every offset
+    built from it is int64), their ray norms, 1/beta, channel masks."""
     pid = tl.program_id(0)
-    b = tl.program_id(1)
+    b = tl.program_id(1).to(tl.int64)
     offs = pid * BLOCK + tl.arange(0, BLOCK)
     mask = offs < HW
     rn = tl.load(rn_ptr + b * HW + offs, mask=mask, other=0.0)
@@ -72,7 +92,7 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     for d in range(0, D):
         t0 = tl.load(t_ptr + b * (D + 1) + d)
         t1 = tl.load(t_ptr + b * (D + 1) + d + 1)
-        f = tl.load(field_ptr + (b * D + d) * HW + offs, mask=mask, other=0.0)
+        f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
         if SDF:
             sigma, _, _ = _laplace(f, inv_beta)
         else:
@@ -84,9 +104,9 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
         opac += w
         dep += w * (0.5 * (t0 + t1))
         if WRITE_W:
-            tl.store(out_w_ptr + (b * D + d) * HW + offs, w, mask=mask)
+            tl.store(out_w_ptr + _plane(b, 0, 1, d, D, HW) + offs, w, mask=mask)
         if HAS_V:
-            v = tl.load(values_ptr + ((b * K + ch[:, None]) * D + d) * HW + offs[None, :],
+            v = tl.load(values_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :],
                         mask=vmask, other=0.0)
             acc += w[None, :] * v
         Pn = P + tau
@@ -111,7 +131,7 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     if HAS_V:
         bgv = tl.load(bgv_ptr + ch, mask=cmask, other=0.0)
         res = acc + (1.0 - opac)[None, :] * bgv[:, None]
-        tl.store(out_v_ptr + (b * K + ch[:, None]) * HW + offs[None, :], res, mask=vmask)
+        tl.store(out_v_ptr + _plane(b, ch[:, None], K, 0, 1, HW) + offs[None, :], res, mask=vmask)
 
 
 @triton.jit
@@ -128,7 +148,8 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     g_ot = tl.load(go_ptr + b * HW + offs, mask=mask, other=0.0) - g_d * bgd
     g_v = tl.zeros([BK, BLOCK], rn.dtype)
     if HAS_GV:
-        g_v = tl.load(gv_ptr + (b * K + ch[:, None]) * HW + offs[None, :], mask=vmask, other=0.0)
+        g_v = tl.load(gv_ptr + _plane(b, ch[:, None], K, 0, 1, HW) + offs[None, :], mask=vmask,
+                      other=0.0)
         bgv = tl.load(bgv_ptr + ch, mask=cmask, other=0.0)
         g_ot -= tl.sum(g_v * bgv[:, None], axis=0)
     kst = tl.load(kstop_ptr + b * HW + offs, mask=mask, other=0)
@@ -139,7 +160,7 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     # T_k behind the stop index: 0 after the cutoff, NaN after a NaN tau (as the
     # reference's weights and gradients are there)
     stopped = mask & (kst < D)
-    f_stop = tl.load(field_ptr + (b * D + kst) * HW + offs, mask=stopped, other=0.0)
+    f_stop = tl.load(field_ptr + _plane(b, 0, 1, kst, D, HW) + offs, mask=stopped, other=0.0)
     t0_stop = tl.load(t_ptr + b * (D + 1) + kst, mask=stopped, other=0.0)
     t1_stop = tl.load(t_ptr + b * (D + 1) + kst + 1, mask=stopped, other=0.0)
     if SDF:
@@ -156,12 +177,12 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
         t1 = tl.load(t_ptr + b * (D + 1) + d + 1)
         e = g_ot + g_d * (0.5 * (t0 + t1))
         if HAS_GW:
-            e += tl.load(gw_ptr + (b * D + d) * HW + offs, mask=mask, other=0.0)
+            e += tl.load(gw_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
         if HAS_GV:
-            v = tl.load(values_ptr + ((b * K + ch[:, None]) * D + d) * HW + offs[None, :],
+            v = tl.load(values_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :],
                         mask=vmask, other=0.0)
             e += tl.sum(g_v * v, axis=0)
-        f = tl.load(field_ptr + (b * D + d) * HW + offs, mask=mask, other=0.0)
+        f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
         if SDF:
             sigma, dsds, dsdb = _laplace(f, inv_beta)
         else:
@@ -186,11 +207,11 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
         R = alpha * e + E * R
         t_next = t_ex
         g_sigma = g_tau * scale
-        tl.store(grad_f_ptr + (b * D + d) * HW + offs, g_sigma * dsds, mask=mask)
+        tl.store(grad_f_ptr + _plane(b, 0, 1, d, D, HW) + offs, g_sigma * dsds, mask=mask)
         g_beta += (g_sigma * dsdb).to(tl.float64)
         if WRITE_GV:
             gvo = g_v * (t_ex * alpha)[None, :]
-            tl.store(grad_v_ptr + ((b * K + ch[:, None]) * D + d) * HW + offs[None, :], gvo,
+            tl.store(grad_v_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :], gvo,
                      mask=vmask)
     nprog = tl.num_programs(0)
     tl.store(grad_beta_ptr + b * nprog + pid, tl.sum(tl.where(mask, g_beta, 0.0), axis=0))
@@ -222,12 +243,13 @@ def forward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, retu
     grid = (triton.cdiv(HW, BLOCK), B)
     negative = torch.empty(grid[0] * B, device=dev, dtype=torch.int32)
     dummy = field
-    _vr_fwd_kernel[grid](
-        values if values is not None else dummy, field, beta, t, ray_norm,
-        bg_value if K > 0 else dummy, bg_depth, out_v if K > 0 else dummy, depth, opacity,
-        weights if return_weights else dummy, kstop, pstop, negative, HW, K, D,
-        CUTOFF=cutoff, SDF=sdf_mode, HAS_V=K > 0, WRITE_W=return_weights,
-        BK=max(1, triton.next_power_of_2(max(K, 1))), BLOCK=BLOCK)
+    with device_guard(field):
+        _vr_fwd_kernel[grid](
+            values if values is not None else dummy, field, beta, t, ray_norm,
+            bg_value if K > 0 else dummy, bg_depth, out_v if K > 0 else dummy, depth, opacity,
+            weights if return_weights else dummy, kstop, pstop, negative, HW, K, D,
+            CUTOFF=cutoff, SDF=sdf_mode, HAS_V=K > 0, WRITE_W=return_weights,
+            BK=max(1, triton.next_power_of_2(max(K, 1))), BLOCK=BLOCK)
     return out_v, depth, opacity, weights, kstop, pstop, negative
 
 
@@ -251,12 +273,13 @@ def backward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, kst
         grad_v.zero_()
         write_gv = False
     dummy = field
-    _vr_bwd_kernel[(nprog, B)](
-        values if K > 0 else dummy, field, beta, t, ray_norm, bg_value if K > 0 else dummy,
-        bg_depth, kstop, pstop, g_values if has_gv else dummy, g_depth, g_opacity,
-        g_weights if g_weights is not None else dummy, grad_v if write_gv else dummy, grad_f,
-        partial, HW, K, D, SDF=sdf_mode, HAS_V=K > 0, HAS_GV=has_gv,
-        HAS_GW=g_weights is not None, WRITE_GV=write_gv,
-        BK=max(1, triton.next_power_of_2(max(K, 1))), BLOCK=BLOCK)
+    with device_guard(field):
+        _vr_bwd_kernel[(nprog, B)](
+            values if K > 0 else dummy, field, beta, t, ray_norm, bg_value if K > 0 else dummy,
+            bg_depth, kstop, pstop, g_values if has_gv else dummy, g_depth, g_opacity,
+            g_weights if g_weights is not None else dummy, grad_v if write_gv else dummy,
+            grad_f, partial, HW, K, D, SDF=sdf_mode, HAS_V=K > 0, HAS_GV=has_gv,
+            HAS_GW=g_weights is not None, WRITE_GV=write_gv,
+            BK=max(1, triton.next_power_of_2(max(K, 1))), BLOCK=BLOCK)
     grad_beta = partial.sum().to(dt) if sdf_mode else torch.zeros((), device=dev, dtype=dt)
     return grad_v, grad_f, grad_beta
