@@ -160,15 +160,9 @@ def report(case: str, launch: Launch, capability: int = 90) -> KernelReport:
     regs = int(_INFO.search(info).group(1))
     stack, spill_st, spill_ld = (int(x) for x in _SPILL.search(info).groups())
     atomics: dict[str, int] = {}
-    for line in ptx.splitlines():
-        line = line.strip()
-        if not (line.startswith("atom.") or line.startswith("red.") or " atom." in line
-                or " red." in line):
-            continue
-        m = _ATOM.search(line)
-        if m:
-            sem = m.group(1) or "default (relaxed)"
-            atomics[sem] = atomics.get(sem, 0) + 1
+    for m in _ATOM.finditer(ptx):
+        sem = m.group(1) or "default (relaxed)"
+        atomics[sem] = atomics.get(sem, 0) + 1
     return KernelReport(case=case, kernel=launch.name.strip("_"),
                         num_warps=compiled.metadata.num_warps, registers=regs,
                         spill_stores=spill_st, spill_loads=spill_ld, stack=stack,

@@ -49,13 +49,18 @@ def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
+        _remove_quietly(tmp)
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def _remove_quietly(path: Path) -> None:
+    """Remove a half-written temporary file, if it is there."""
+    try:
+        path.unlink()
+    except OSError:
+        pass
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -81,10 +86,7 @@ def copy_checkpoint(src: Path, dst: Path) -> None:
             shutil.copyfile(src, tmp)
         os.replace(tmp, dst)
     except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
+        _remove_quietly(tmp)
         raise
 
 

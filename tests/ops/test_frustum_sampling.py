@@ -297,6 +297,16 @@ def test_cpp_gradcheck_sample_frustum_float64():
 # --------------------------------------------------------------------------- triton (interpreter)
 
 
+def assert_triton_matches_reference(op, inputs, tol=1e-5):
+    """``op(backend)`` -> a function of ``inputs``: triton's output and input gradients
+    (for one random upstream gradient) within ``tol`` of the torch reference's."""
+    g = torch.randn_like(op("torch")(*inputs))
+    ref, gref = run_grads(op("torch"), inputs, g)
+    out, gout = run_grads(op("triton"), inputs, g)
+    assert rel(out, ref) <= tol
+    assert all(rel(a, b) <= tol for a, b in zip(gout, gref))
+
+
 @needs_triton
 @pytest.mark.parametrize("cl", [False, True])
 def test_triton_matches_reference(cl):
@@ -311,12 +321,7 @@ def test_triton_matches_reference(cl):
         return lambda a, b: frustum_to_voxel(a, proj, (11.0, 21.0), (2.5, 6.5), grid, density=b,
                                              cam_from_grid=M, backend=backend)
 
-    ref = op("torch")(f, d)
-    g = torch.randn_like(ref)
-    ref, gref = run_grads(op("torch"), [f, d], g)
-    out, gout = run_grads(op("triton"), [f, d], g)
-    assert rel(out, ref) <= 1e-5
-    assert all(rel(a, b) <= 1e-5 for a, b in zip(gout, gref))
+    assert_triton_matches_reference(op, [f, d])
 
 
 @needs_triton
@@ -340,12 +345,7 @@ def test_triton_at_gpu_block_sizes_with_several_programs_and_tails(monkeypatch):
         return lambda a, b: frustum_to_voxel(a, proj, (11.0, 21.0), (2.5, 6.5), grid, density=b,
                                              backend=backend)
 
-    ref = op("torch")(f, d)
-    g = torch.randn_like(ref)
-    ref, gref = run_grads(op("torch"), [f, d], g)
-    out, gout = run_grads(op("triton"), [f, d], g)
-    assert rel(out, ref) <= 1e-5
-    assert all(rel(a, b) <= 1e-5 for a, b in zip(gout, gref))
+    assert_triton_matches_reference(op, [f, d])
 
 
 def test_triton_constants_are_uploaded_once():
