@@ -104,4 +104,28 @@ void check_dim(const V& v, int d, int64_t expected, const char* name) {
   }
 }
 
+// Throw ValueError unless v has the sizes `shape`.
+template <typename V>
+inline void check_shape(const V& v, std::initializer_list<int64_t> shape, const char* name) {
+  int d = 0;
+  for (int64_t s : shape) check_dim(v, d++, s, name);
+}
+
+// A dense 5-D array in NCDHW (dense_nc) or NDHWC (dense_cl) order (size-1 axes
+// may have any stride).
+template <typename V>
+inline bool dense_nc(const V& v) {
+  const int64_t W = v.size[4], H = v.size[3], D = v.size[2], C = v.size[1];
+  return (W == 1 || v.stride[4] == 1) && (H == 1 || v.stride[3] == W) &&
+         (D == 1 || v.stride[2] == H * W) && (C == 1 || v.stride[1] == D * H * W) &&
+         (v.size[0] == 1 || v.stride[0] == C * D * H * W);
+}
+template <typename V>
+inline bool dense_cl(const V& v) {
+  const int64_t W = v.size[4], H = v.size[3], D = v.size[2], C = v.size[1];
+  return (C == 1 || v.stride[1] == 1) && (W == 1 || v.stride[4] == C) &&
+         (H == 1 || v.stride[3] == W * C) && (D == 1 || v.stride[2] == H * W * C) &&
+         (v.size[0] == 1 || v.stride[0] == D * H * W * C);
+}
+
 }  // namespace mononerd

@@ -74,7 +74,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -307,6 +307,14 @@ def _new_out(features: Tensor, points: Optional[Tensor], grid_shape: Sequence[in
                        device=features.device, memory_format=fmt)
 
 
+def _sampling(C, grid_shape, origin, step, image_size, depth_range):
+    """The geometry of a call as the C++ entry points take it (``csrc/frustum_sampling/
+    frustum_sampling.h``, ``Sampling``)."""
+    return C.FrustumSampling(grid_shape=tuple(grid_shape), origin=tuple(origin),
+                             step=tuple(step), image_size=tuple(image_size),
+                             depth_range=tuple(depth_range))
+
+
 @torch.library.custom_op("mononerd::frustum_sampling_fwd", mutates_args=())
 def _fused_forward(features: Tensor, density: Optional[Tensor], mats: Tensor,
                    points: Optional[Tensor], grid_shape: list[int], origin: list[float],
@@ -320,10 +328,11 @@ def _fused_forward(features: Tensor, density: Optional[Tensor], mats: Tensor,
 
         tri.forward(features, density, mats, points, origin, step, image_size, depth_range, out)
         return out
-    a = _ext.as_array
-    _ext.ext().frustum_sampling_forward(
-        a(features), a(density), a(mats), a(points), tuple(grid_shape), tuple(origin),
-        tuple(step), tuple(image_size), tuple(depth_range), a(out), _ext.num_threads())
+    a, C = _ext.as_array, _ext.ext()
+    C.frustum_sampling_forward(
+        features=a(features), density=a(density), mats=a(mats), points=a(points),
+        sampling=_sampling(C, grid_shape, origin, step, image_size, depth_range), out=a(out),
+        num_threads=_ext.num_threads())
     return out
 
 
@@ -358,12 +367,12 @@ def _fused_backward(g_out: Tensor, features: Tensor,
                      depth_range, grad_f if need_features else None,
                      grad_d if need_density else None)
         return grad_f, grad_d
-    a = _ext.as_array
-    _ext.ext().frustum_sampling_backward(
-        a(features), a(density), a(mats), a(points), tuple(grid_shape), tuple(origin),
-        tuple(step), tuple(image_size), tuple(depth_range), a(g_out),
-        a(grad_f) if need_features else None, a(grad_d) if need_density else None,
-        _ext.num_threads())
+    a, C = _ext.as_array, _ext.ext()
+    C.frustum_sampling_backward(
+        features=a(features), density=a(density), mats=a(mats), points=a(points),
+        sampling=_sampling(C, grid_shape, origin, step, image_size, depth_range),
+        g_out=a(g_out), grad_features=a(grad_f) if need_features else None,
+        grad_density=a(grad_d) if need_density else None, num_threads=_ext.num_threads())
     return grad_f, grad_d
 
 
@@ -466,6 +475,69 @@ def _check_common(op: str, image_size: object, depth_range: object, backend: str
     return (h_img, w_img), (z_first, z_last), resolved
 
 
+class _Sampled(NamedTuple):
+    """The validated arguments of one call (``_validate_voxel`` / ``_validate_points``):
+    detached constants, float pairs, and the resolved backend."""
+
+    volume: Tensor  # features (frustum_to_voxel) or volume (sample_frustum)
+    density: Optional[Tensor]
+    proj: Tensor
+    points: Optional[Tensor]
+    cam_from_grid: Optional[Tensor]
+    image_size: tuple[float, float]
+    depth_range: tuple[float, float]
+    backend: str
+
+
+def _validate_voxel(features, proj, image_size, depth_range, grid, density, cam_from_grid,
+                    backend) -> _Sampled:
+    """The arguments of :func:`frustum_to_voxel`, checked (one exception per mistake)."""
+    features = _check_volume(_OP_V, "features", features, "[B, C, D, Hf, Wf]")
+    B, C, D, Hf, Wf = features.shape
+    dtype, device = features.dtype, features.device
+    if density is not None:
+        density = check_tensor(_OP_V, "density", density, 5, "[B, 1, D, Hf, Wf]", dtype=dtype,
+                               device=device, like=f"features ({dtype})")
+        check_dims(_OP_V, "density", density, (B, 1, D, Hf, Wf),
+                   f"[B, 1, D, Hf, Wf] = [{B}, 1, {D}, {Hf}, {Wf}] (one channel, the "
+                   f"frustum of features)", f"features of shape {tuple(features.shape)}")
+    proj = _check_proj(_OP_V, proj, B, dtype, device,
+                       f"features ({dtype}, shape {tuple(features.shape)})")
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"{_OP_V}: grid must be a mononerd.ops.VoxelGrid, got "
+                        f"{type(grid).__name__}")
+    if cam_from_grid is not None:
+        if not isinstance(cam_from_grid, torch.Tensor) or cam_from_grid.dim() not in (2, 3):
+            raise (TypeError if not isinstance(cam_from_grid, torch.Tensor) else ValueError)(
+                f"{_OP_V}: cam_from_grid must be a tensor of shape [4, 4] or [B, 4, 4], got "
+                f"{getattr(cam_from_grid, 'shape', type(cam_from_grid).__name__)}")
+        nd = cam_from_grid.dim()
+        check_tensor(_OP_V, "cam_from_grid", cam_from_grid, nd, "[4, 4] or [B, 4, 4]",
+                     dtype=dtype, device=device, like=f"features ({dtype})")
+        want = (4, 4) if nd == 2 else (B, 4, 4)
+        check_dims(_OP_V, "cam_from_grid", cam_from_grid, want,
+                   f"[4, 4] or [B, 4, 4] = [{B}, 4, 4]")
+        cam_from_grid = cam_from_grid.detach()
+    image_size, depth_range, be = _check_common(_OP_V, image_size, depth_range, backend, device)
+    return _Sampled(features, density, proj.detach(), None, cam_from_grid, image_size,
+                    depth_range, be)
+
+
+def _validate_points(volume, points, proj, image_size, depth_range, backend) -> _Sampled:
+    """The arguments of :func:`sample_frustum`, checked (one exception per mistake)."""
+    volume = _check_volume(_OP_S, "volume", volume, "[B, C, D, Hf, Wf]")
+    B = volume.shape[0]
+    dtype, device = volume.dtype, volume.device
+    like = f"volume ({dtype}, shape {tuple(volume.shape)})"
+    points = check_tensor(_OP_S, "points", points, 3, "[B, N, 3]", dtype=dtype, device=device,
+                          like=like)
+    check_dims(_OP_S, "points", points, (B, None, 3), f"[B, N, 3] = [{B}, N, 3]", like)
+    proj = _check_proj(_OP_S, proj, B, dtype, device, like)
+    image_size, depth_range, be = _check_common(_OP_S, image_size, depth_range, backend, device)
+    return _Sampled(volume, None, proj.detach(), points.detach(), None, image_size,
+                    depth_range, be)
+
+
 # --------------------------------------------------------------------------- public ops
 
 
@@ -501,43 +573,17 @@ def frustum_to_voxel(features: Tensor, proj: Tensor, image_size: tuple[float, fl
     Gradients flow to ``features`` and ``density``. All tensors share one dtype
     (float32 or float64) and device.
     """
-    features = _check_volume(_OP_V, "features", features, "[B, C, D, Hf, Wf]")
-    B, C, D, Hf, Wf = features.shape
-    dtype, device = features.dtype, features.device
-    if density is not None:
-        density = check_tensor(_OP_V, "density", density, 5, "[B, 1, D, Hf, Wf]", dtype=dtype,
-                               device=device, like=f"features ({dtype})")
-        check_dims(_OP_V, "density", density, (B, 1, D, Hf, Wf),
-                   f"[B, 1, D, Hf, Wf] = [{B}, 1, {D}, {Hf}, {Wf}] (one channel, the "
-                   f"frustum of features)", f"features of shape {tuple(features.shape)}")
-    proj = _check_proj(_OP_V, proj, B, dtype, device,
-                       f"features ({dtype}, shape {tuple(features.shape)})")
-    if not isinstance(grid, VoxelGrid):
-        raise TypeError(f"{_OP_V}: grid must be a mononerd.ops.VoxelGrid, got "
-                        f"{type(grid).__name__}")
-    if cam_from_grid is not None:
-        if not isinstance(cam_from_grid, torch.Tensor) or cam_from_grid.dim() not in (2, 3):
-            raise (TypeError if not isinstance(cam_from_grid, torch.Tensor) else ValueError)(
-                f"{_OP_V}: cam_from_grid must be a tensor of shape [4, 4] or [B, 4, 4], got "
-                f"{getattr(cam_from_grid, 'shape', type(cam_from_grid).__name__)}")
-        nd = cam_from_grid.dim()
-        check_tensor(_OP_V, "cam_from_grid", cam_from_grid, nd, "[4, 4] or [B, 4, 4]",
-                     dtype=dtype, device=device, like=f"features ({dtype})")
-        want = (4, 4) if nd == 2 else (B, 4, 4)
-        check_dims(_OP_V, "cam_from_grid", cam_from_grid, want,
-                   f"[4, 4] or [B, 4, 4] = [{B}, 4, 4]")
-    image_size, depth_range, be = _check_common(_OP_V, image_size, depth_range, backend, device)
-    proj = proj.detach()
-    if cam_from_grid is not None:
-        cam_from_grid = cam_from_grid.detach()
-    if be == "torch":
-        return frustum_to_voxel_reference(features, proj, image_size, depth_range, grid,
-                                          density=density, cam_from_grid=cam_from_grid)
-    if cam_from_grid is None:
-        cam_from_grid = default_cam_from_grid(torch.float64, device)
-    mats = _compose(proj, cam_from_grid)
-    return _fused_forward(features, density, mats, None, list(grid.shape), list(grid.origin),
-                          list(grid.voxel_size), list(image_size), list(depth_range), be)
+    v = _validate_voxel(features, proj, image_size, depth_range, grid, density,
+                        cam_from_grid, backend)
+    if v.backend == "torch":
+        return frustum_to_voxel_reference(v.volume, v.proj, v.image_size, v.depth_range, grid,
+                                          density=v.density, cam_from_grid=v.cam_from_grid)
+    cam = v.cam_from_grid
+    if cam is None:
+        cam = default_cam_from_grid(torch.float64, v.volume.device)
+    return _fused_forward(v.volume, v.density, _compose(v.proj, cam), None, list(grid.shape),
+                          list(grid.origin), list(grid.voxel_size), list(v.image_size),
+                          list(v.depth_range), v.backend)
 
 
 def sample_frustum(volume: Tensor, points: Tensor, proj: Tensor,
@@ -555,19 +601,12 @@ def sample_frustum(volume: Tensor, points: Tensor, proj: Tensor,
         [B, C, N]; points behind the camera, with a non-finite projection or outside
         the frustum give exactly 0. Gradients flow to ``volume`` only.
     """
-    volume = _check_volume(_OP_S, "volume", volume, "[B, C, D, Hf, Wf]")
-    B, C = volume.shape[:2]
-    dtype, device = volume.dtype, volume.device
-    like = f"volume ({dtype}, shape {tuple(volume.shape)})"
-    points = check_tensor(_OP_S, "points", points, 3, "[B, N, 3]", dtype=dtype, device=device,
-                          like=like)
-    check_dims(_OP_S, "points", points, (B, None, 3), f"[B, N, 3] = [{B}, N, 3]", like)
-    proj = _check_proj(_OP_S, proj, B, dtype, device, like)
-    image_size, depth_range, be = _check_common(_OP_S, image_size, depth_range, backend, device)
-    proj, points = proj.detach(), points.detach()
-    if be == "torch":
-        return sample_frustum_reference(volume, points, proj, image_size, depth_range)
-    N = points.shape[1]
-    out = _fused_forward(volume, None, _compose(proj, None), points, [1, 1, N], [0.0] * 3,
-                         [1.0] * 3, list(image_size), list(depth_range), be)
+    v = _validate_points(volume, points, proj, image_size, depth_range, backend)
+    if v.backend == "torch":
+        return sample_frustum_reference(v.volume, v.points, v.proj, v.image_size,
+                                        v.depth_range)
+    B, C = v.volume.shape[:2]
+    N = v.points.shape[1]
+    out = _fused_forward(v.volume, None, _compose(v.proj, None), v.points, [1, 1, N], [0.0] * 3,
+                         [1.0] * 3, list(v.image_size), list(v.depth_range), v.backend)
     return out.reshape(B, C, N)

@@ -629,18 +629,26 @@ def test_cpp_kernel_rejects_bad_arrays():
     f = torch.zeros(1, 2, 3, 4, 5).numpy()
     mats = torch.zeros(1, 4, 4, dtype=torch.float64).numpy()
     out = torch.zeros(1, 2, 1, 1, 3).numpy()
-    geo = ((1, 1, 3), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (9.0, 11.0), (2.0, 5.0))
-    C.frustum_sampling_forward(f, None, mats, None, *geo, out, 1)
+    geo = dict(grid_shape=(1, 1, 3), origin=(0.0, 0.0, 0.0), step=(1.0, 1.0, 1.0),
+               image_size=(9.0, 11.0))
+    sampling = C.FrustumSampling(**geo, depth_range=(2.0, 5.0))
+    fwd = dict(features=f, density=None, mats=mats, points=None, sampling=sampling,
+               num_threads=1)
+    bwd = dict(fwd, g_out=out)
+    C.frustum_sampling_forward(**fwd, out=out)
+    with pytest.raises(TypeError):  # keywords only: the header is the contract
+        C.frustum_sampling_forward(f, None, mats, None, sampling, out, 1)
     with pytest.raises(ValueError, match="out"):
-        C.frustum_sampling_forward(f, None, mats, None, *geo, out[:, :1], 1)
+        C.frustum_sampling_forward(**fwd, out=out[:, :1])
     with pytest.raises(ValueError, match="mats"):
-        C.frustum_sampling_forward(f, None, mats.astype("float32"), None, *geo, out, 1)
+        C.frustum_sampling_forward(**dict(fwd, mats=mats.astype("float32")), out=out)
     with pytest.raises(ValueError, match="depth_range"):
-        C.frustum_sampling_forward(f, None, mats, None, *geo[:4], (2.0, 2.0), out, 1)
+        flat = C.FrustumSampling(**geo, depth_range=(2.0, 2.0))
+        C.frustum_sampling_forward(**dict(fwd, sampling=flat), out=out)
     with pytest.raises(ValueError, match="grad_features"):
-        C.frustum_sampling_backward(f, None, mats, None, *geo, out, f[:, :, ::2], None, 1)
+        C.frustum_sampling_backward(**bwd, grad_features=f[:, :, ::2], grad_density=None)
     with pytest.raises(ValueError, match="grad_density"):
-        C.frustum_sampling_backward(f, None, mats, None, *geo, out, None, f[:, :1], 1)
+        C.frustum_sampling_backward(**bwd, grad_features=None, grad_density=f[:, :1])
 
 
 # --------------------------------------------------------------------------- torch.compile
@@ -942,3 +950,91 @@ def test_upstream_gradient_layouts(backend, dtype, cl, points):
     want = torch.autograd.grad(out, wrt, torch.ones_like(out))
     for a, b in zip(got, want):
         assert rel(a, b) <= 1e-6
+
+
+# --------------------------------------------------------------------------- kernel paths
+
+
+def _path_case(name: str):
+    """(op(backend, dtype) -> (output, gradients), the kernel paths the case must run)."""
+    gen = torch.Generator().manual_seed(5)
+    cl = name.startswith("cl")
+    f, d = volumes(C=1 if "one_channel" in name else 6, D=10, cl=cl)
+    proj = make_proj(2)
+    if "points" in name:
+        n = 1 if "single" in name else 60  # 60 points: sparse in a 10 x 9 x 11 frustum
+        z = DEPTH[0] + (DEPTH[1] - DEPTH[0]) * torch.rand(2, n, generator=gen)
+        pts = torch.stack([(torch.rand(2, n, generator=gen) - 0.5) * z * 0.8,
+                           (torch.rand(2, n, generator=gen) - 0.5) * z * 0.4, z], dim=-1)
+
+        def op(backend, dt):
+            vol = f.detach().to(dt).requires_grad_(True)
+            out = sample_frustum(vol, pts.to(dt), proj.to(dt), IMG, DEPTH, backend=backend)
+            return out, torch.autograd.grad(out, [vol], torch.ones_like(out))
+        return op
+
+    grid = GRID
+    if "behind" in name:  # the first tiles along x lie behind the camera
+        grid = VoxelGrid(x=(-12.0, 8.0), y=(-4.0, 4.0), z=(-2.0, 1.5),
+                         voxel_size=(0.5, 0.4, 0.5))
+    gated = "ungated" not in name
+    shape = (2, f.shape[1], *grid.shape)
+    if "g_strided" in name:
+        g = torch.randn(*shape[:-1], 2 * shape[-1], generator=gen)[..., ::2]
+    elif "g_sum" in name:
+        g = torch.ones(()).expand(shape)  # the gradient of out.sum()
+    else:
+        g = torch.randn(*shape, generator=gen)
+        if cl:
+            g = g.to(memory_format=torch.channels_last_3d)
+
+    def op(backend, dt):
+        fl = f.detach().to(dt).requires_grad_("density_only" not in name)
+        dl = d.detach().to(dt).requires_grad_(gated) if gated else None
+        out = frustum_to_voxel(fl, proj.to(dt), IMG, DEPTH, grid, density=dl, backend=backend)
+        wrt = [x for x in (fl, dl) if x is not None and x.requires_grad]
+        return out, torch.autograd.grad(out, wrt, g.to(dt))
+    return op
+
+
+# case -> the paths (kernel_cpu.h, enum Path) it must run
+PATH_CASES = {
+    "ncdhw": ["forward_box", "backward_gather_transpose", "backward_channel_grad_dot"],
+    "ncdhw_ungated_g_strided": ["forward_box", "backward_gather_strided",
+                                "backward_channel_grad"],
+    "ncdhw_density_only": ["backward_channel_dot"],
+    "ncdhw_behind": ["forward_empty_tile", "forward_box"],
+    "cl": ["forward_channels_last_rows", "backward_gather_rows", "backward_vector_grad_dot"],
+    "cl_ungated_g_sum": ["forward_channels_last_rows", "backward_gather_fill",
+                         "backward_vector_grad"],
+    "cl_points": ["forward_channels_last_to_strided", "backward_vector_grad"],
+    "cl_points_single": ["forward_channels_last_direct"],
+    "ncdhw_points": ["forward_sparse_tile", "backward_gather_transpose", "backward_channel_grad"],
+    "ncdhw_points_one_channel": ["forward_one_channel"],
+}
+
+
+@needs_cpp
+def test_every_kernel_path_runs_and_matches_the_reference():
+    """Each code path of the CPU kernels (chosen per call or per tile from the layouts
+    and the sparsity; counted by the kernels) is run by a case here, and each case
+    matches the float64 reference: a path that no case reaches fails this test."""
+    from mononerd.ops import _ext
+
+    counts = _ext.ext().frustum_sampling_path_counts
+    counts(reset=True)
+    seen = set()
+    for name, paths in PATH_CASES.items():
+        op = _path_case(name)
+        want_out, want_g = op("torch", torch.float64)
+        counts(reset=True)
+        out, got_g = op("cpp", torch.float32)
+        ran = {p for p, n in counts(reset=True).items() if n > 0}
+        missing = set(paths) - ran
+        assert not missing, f"{name}: did not run {sorted(missing)} (ran {sorted(ran)})"
+        seen |= ran
+        assert rel(out, want_out) <= 1e-5, name
+        assert len(got_g) == len(want_g)
+        for a, b in zip(got_g, want_g):
+            assert rel(a, b) <= 1e-5, name
+    assert seen == set(counts()), f"paths no case runs: {sorted(set(counts()) - seen)}"
