@@ -19,6 +19,14 @@
 #define MONONERD_ASSERT(cond, msg) ((void)0)
 #endif
 
+// For per-item functions of the hot loops that the compiler's heuristics would
+// otherwise leave as calls (large bodies called from one place).
+#if defined(__GNUC__) || defined(__clang__)
+#define MONONERD_ALWAYS_INLINE inline __attribute__((always_inline))
+#else
+#define MONONERD_ALWAYS_INLINE inline
+#endif
+
 namespace mononerd {
 
 namespace py = pybind11;

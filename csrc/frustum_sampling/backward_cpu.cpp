@@ -160,8 +160,8 @@ struct Backward {
         vector_c(grads.gfeat && (args.C == 1 || grads.gfeat->stride[1] == 1)) {}
 
   // Append an item if it has a corner in [lo, hi).
-  inline void add(BwdTile<T>& t, int64_t b, const Corners& s, int64_t goff, int64_t lo,
-                  int64_t hi) const {
+  MONONERD_ALWAYS_INLINE void add(BwdTile<T>& t, int64_t b, const Corners& s, int64_t goff,
+                                  int64_t lo, int64_t hi) const {
     const unsigned sm = s.mask & corner_mask(axis_bits(s.d0, lo, hi), 3u, 3u);
     if (sm == 0) return;
     const size_t i = static_cast<size_t>(t.n++);

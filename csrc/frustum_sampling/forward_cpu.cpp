@@ -87,7 +87,8 @@ struct FwdTile {
   }
 
   // Item with corners s (valid or not) whose output sits at out_off.
-  void add(const Args<T>& a, int64_t b, bool valid, const Corners& s, int64_t out_off) {
+  MONONERD_ALWAYS_INLINE void add(const Args<T>& a, int64_t b, bool valid, const Corners& s,
+                                  int64_t out_off) {
     const int32_t slot = static_cast<int32_t>(nslot++);
     ++run_len[static_cast<size_t>(nrun - 1)];
     if (!valid || s.mask == 0) {
