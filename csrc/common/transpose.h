@@ -58,4 +58,32 @@ void transpose(const T* src, int64_t sld, T* dst, int64_t dld, int64_t rows, int
     for (int64_t i = i0; i < rows; ++i) dst[j * dld + i] = src[i * sld + j];
 }
 
+// dst[j * dld + i] += src[i * sld + j] for i < rows, j < cols (the transpose of
+// src added into dst); 8 x 8 AVX blocks for float.
+template <typename T>
+void transpose_add(const T* src, int64_t sld, T* dst, int64_t dld, int64_t rows, int64_t cols) {
+  int64_t i0 = 0;
+#if defined(__AVX__)
+  if (std::is_same<T, float>::value) {
+    const float* s = reinterpret_cast<const float*>(src);
+    float* d = reinterpret_cast<float*>(dst);
+    alignas(32) float blk[64];
+    for (; i0 + 8 <= rows; i0 += 8) {
+      int64_t j0 = 0;
+      for (; j0 + 8 <= cols; j0 += 8) {
+        transpose8x8(s + i0 * sld + j0, sld, blk, 8);
+        for (int j = 0; j < 8; ++j) {
+          float* q = d + (j0 + j) * dld + i0;
+          _mm256_storeu_ps(q, _mm256_add_ps(_mm256_loadu_ps(q), _mm256_load_ps(blk + 8 * j)));
+        }
+      }
+      for (int64_t j = j0; j < cols; ++j)
+        for (int64_t i = i0; i < i0 + 8; ++i) d[j * dld + i] += s[i * sld + j];
+    }
+  }
+#endif
+  for (int64_t j = 0; j < cols; ++j)
+    for (int64_t i = i0; i < rows; ++i) dst[j * dld + i] += src[i * sld + j];
+}
+
 }  // namespace mononerd

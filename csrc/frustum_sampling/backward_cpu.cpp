@@ -81,6 +81,8 @@ struct BwdTile {
   int64_t cap = 0, n = 0;
   std::vector<int64_t> fb, gfb, gdb, goff;     // bases: features, dF, dden; offset in G
   std::vector<int64_t> cell;                   // corner 0's (d0, h0, w0) as one key
+  std::vector<int64_t> dhw;                    // [cap][3]: corner 0's (d0, h0, w0)
+  int64_t b = 0;                               // the batch item of every item of the tile
   std::vector<T> w, gate, dgate, dot;          // weights [cap][8]; tanh, sech^2; sum_c G_c s_c
   std::vector<T> dv;                           // [cap][8]: sum_c G_c F_c[corner k]
   std::vector<unsigned char> mask, slab_mask;  // in-bounds corners; those also in the slab
@@ -93,6 +95,7 @@ struct BwdTile {
   BwdTile(int64_t c, int64_t channels) : cap(c) {
     const size_t s = static_cast<size_t>(c);
     fb.resize(s), gfb.resize(s), gdb.resize(s), goff.resize(s), cell.resize(s);
+    dhw.resize(3 * s);
     w.resize(8 * s), gate.resize(s), dgate.resize(s), dot.resize(s), dv.resize(8 * s);
     mask.resize(s), slab_mask.resize(s);
     gbuf.resize(s * static_cast<size_t>(channels));
@@ -131,8 +134,11 @@ template <typename T>
 struct BwdWork {
   BwdTile<T> tile;
   RowBuffer rows;
-  std::vector<T> gv;  // [C]
-  BwdWork(int64_t cap, int64_t nx, int64_t C) : tile(cap, C), rows(nx), gv(static_cast<size_t>(C)) {}
+  std::vector<T> gv;          // [C]
+  Box fbox, gbox;             // channel-strided F and dF: the tile's boxes (box pass)
+  std::vector<T> fbuf, gbuf;  // their channels-last copies [cells][C]
+  BwdWork(int64_t cap, int64_t nx, int64_t C)
+      : tile(cap, C), rows(nx), gv(static_cast<size_t>(C)) {}
 };
 
 template <typename T>
@@ -142,12 +148,13 @@ struct Backward {
   const Args<T>& a;
   const Grads<T>& gr;
   CornerOffsets cof, cog, cod;
-  // How the feature gradient is scattered (both read G from gbuf [n][C], gathered
-  // once per tile). Unit channel stride (or C = 1): item by item, a vector loop over
-  // C per corner (vector_pass). Channel-strided (dense NCDHW), or no feature
-  // gradient: channel by channel over the tile (channel_pass), so that no
-  // temporary beyond the tile's lists is needed.
-  bool vector_c = false;
+  // How a tile's gradients are formed (both passes read G from gbuf [n][C],
+  // gathered once per tile): vector loops over C, item by item (vector_pass),
+  // reading F and adding dF in place where they have unit channel stride (or C = 1)
+  // and through the tile's channels-last boxes of them where they are
+  // channel-strided (box_pass); a tile whose box would be large compared to its
+  // items (sparse) runs channel by channel instead (channel_pass), with no
+  // temporary beyond the tile's lists.
 
   Backward(const Args<T>& args, const Grads<T>& grads)
       : a(args),
@@ -156,8 +163,7 @@ struct Backward {
         cog(grads.gfeat ? grads.gfeat->stride[2] : 0, grads.gfeat ? grads.gfeat->stride[3] : 0,
             grads.gfeat ? grads.gfeat->stride[4] : 0),
         cod(grads.gden ? grads.gden->stride[2] : 0, grads.gden ? grads.gden->stride[3] : 0,
-            grads.gden ? grads.gden->stride[4] : 0),
-        vector_c(grads.gfeat && (args.C == 1 || grads.gfeat->stride[1] == 1)) {}
+            grads.gden ? grads.gden->stride[4] : 0) {}
 
   // Append an item if it has a corner in [lo, hi).
   MONONERD_ALWAYS_INLINE void add(BwdTile<T>& t, int64_t b, const Corners& s, int64_t goff,
@@ -174,6 +180,7 @@ struct Backward {
     t.fb[i] = a.feat_base(b, s);
     // make_corners clamps the indices to [-2, size + 1]: the key is unique per cell.
     t.cell[i] = ((s.d0 + 2) * (a.geo.H + 4) + (s.h0 + 2)) * (a.geo.W + 4) + (s.w0 + 2);
+    t.dhw[3 * i] = s.d0, t.dhw[3 * i + 1] = s.h0, t.dhw[3 * i + 2] = s.w0;
     if (gr.gfeat) {
       const View<T, 5>& G = *gr.gfeat;
       t.gfb[i] = b * G.stride[0] + s.d0 * G.stride[2] + s.h0 * G.stride[3] + s.w0 * G.stride[4];
@@ -227,51 +234,104 @@ struct Backward {
     }
   }
 
-  // Item by item over gbuf (unit channel stride gradient). kGrad: the feature
-  // gradient, a vector loop over C per corner in the slab. kDot: dot_i =
+  // Where the vector pass reads F or adds dF: unit channel stride (channels-last
+  // arrays, or a tile's box of a channel-strided one), corner k of item i at
+  // data + base[i] + off.o[k] (corner 0 may be outside: the offsets are integers).
+  template <typename P>
+  struct Site {
+    P* data;
+    const int64_t* base;
+    CornerOffsets off;
+  };
+
+  // Item by item over gbuf, vector loops over C. kGrad: the feature gradient, per
+  // corner in the slab dF[corner k] += w_k G gate (into g). kDot: dot_i =
   // sum_k w_k (sum_c G_c F_c[corner k]) over the in-bounds corners, re-gathered
-  // from the features (a vector reduction over C per corner).
+  // from f (a vector reduction over C per corner).
   template <bool kGrad, bool kDot>
-  void vector_pass(BwdTile<T>& t, T* gv) const {
-    const int64_t C = a.C, fsc = a.feat.stride[1];
+  void vector_pass(BwdTile<T>& t, T* gv, const Site<const T>& f, const Site<T>& g) const {
+    const int64_t C = a.C;
     for (int64_t i = 0; i < t.n; ++i) {
       const size_t u = static_cast<size_t>(i);
       const T* gp = t.gbuf.data() + i * C;
       const T* wi = t.w.data() + 8 * i;
       if (kGrad) {
-        const T g = t.gate[u];
+        const T gate = t.gate[u];
 #pragma omp simd
-        for (int64_t c = 0; c < C; ++c) gv[c] = gp[c] * g;
+        for (int64_t c = 0; c < C; ++c) gv[c] = gp[c] * gate;
         const unsigned m = t.slab_mask[u];
-        const int64_t base = t.gfb[u];  // corner 0 may be outside
-        T* dst = gr.gfeat->data;
+        T* dst = g.data + g.base[u];
         for (int k = 0; k < 8; ++k) {
           if (!(m >> k & 1u)) continue;
           const T wk = wi[k];
-          T* q = dst + (base + cog.o[k]);
+          T* q = dst + g.off.o[k];
 #pragma omp simd
           for (int64_t c = 0; c < C; ++c) q[c] += wk * gv[c];
         }
       }
       if (kDot) {
         const unsigned m = t.mask[u];
-        const int64_t base = t.fb[u];
+        const T* src = f.data + f.base[u];
         T dot = T(0);
         for (int k = 0; k < 8; ++k) {
           if (!(m >> k & 1u)) continue;
-          const T* fk = a.feat.data + (base + cof.o[k]);
+          const T* fk = src + f.off.o[k];
           T dk = T(0);
-          if (fsc == 1) {
 #pragma omp simd reduction(+ : dk)
-            for (int64_t c = 0; c < C; ++c) dk += gp[c] * fk[c];
-          } else {
-            for (int64_t c = 0; c < C; ++c) dk += gp[c] * fk[c * fsc];
-          }
+          for (int64_t c = 0; c < C; ++c) dk += gp[c] * fk[c];
           dot += wi[k] * dk;
         }
         t.dot[u] = dot;
       }
     }
+  }
+
+  // Channel-strided F (for the dot) or dF: the vector pass on the tile's boxes of
+  // them, copied in (F) / accumulated and added out (dF) channels-last. False
+  // (nothing done) when a box is large compared to the tile (sparse items).
+  bool box_pass(BwdWork<T>& wk, bool need_f, bool need_d) const {
+    BwdTile<T>& t = wk.tile;
+    const int64_t C = a.C, n = t.n;
+    const bool f_box = need_d && C > 1 && a.feat.stride[1] != 1;
+    const bool g_box = need_f && C > 1 && gr.gfeat->stride[1] != 1;
+    wk.fbox.clear();
+    wk.gbox.clear();
+    for (int64_t i = 0; i < n; ++i) {
+      const int64_t* q = t.dhw.data() + 3 * i;
+      if (f_box) wk.fbox.extend(q[0], q[1], q[2], t.mask[static_cast<size_t>(i)]);
+      if (g_box) wk.gbox.extend(q[0], q[1], q[2], t.slab_mask[static_cast<size_t>(i)]);
+    }
+    const int64_t limit = std::min(kBoxMaxCells, 4 * n);
+    if (wk.fbox.cells() > limit || wk.gbox.cells() > limit) return false;
+    Site<const T> f{a.feat.data, t.fb.data(), cof};
+    Site<T> g{need_f ? gr.gfeat->data : nullptr, t.gfb.data(), cog};
+    if (f_box) {
+      wk.fbuf.resize(static_cast<size_t>(wk.fbox.cells() * C));
+      load_box(a.feat, t.b, wk.fbox, wk.fbuf.data());
+      for (int64_t i = 0; i < n; ++i) {
+        const int64_t* q = t.dhw.data() + 3 * i;
+        t.fb[static_cast<size_t>(i)] = wk.fbox.base(q[0], q[1], q[2], C);
+      }
+      f = Site<const T>{wk.fbuf.data(), t.fb.data(), wk.fbox.offsets(C)};
+    }
+    if (g_box) {
+      wk.gbuf.assign(static_cast<size_t>(wk.gbox.cells() * C), T(0));
+      for (int64_t i = 0; i < n; ++i) {
+        const int64_t* q = t.dhw.data() + 3 * i;
+        t.gfb[static_cast<size_t>(i)] = wk.gbox.base(q[0], q[1], q[2], C);
+      }
+      g = Site<T>{wk.gbuf.data(), t.gfb.data(), wk.gbox.offsets(C)};
+    }
+    if (need_f && need_d)
+      vector_pass<true, true>(t, wk.gv.data(), f, g);
+    else if (need_f)
+      vector_pass<true, false>(t, wk.gv.data(), f, g);
+    else
+      vector_pass<false, true>(t, wk.gv.data(), f, g);
+    if (g_box && !wk.gbox.empty()) add_box(wk.gbuf.data(), wk.gbox, *gr.gfeat, t.b);
+    count_path(need_f ? (need_d ? kBwdVectorGradDot : kBwdVectorGrad) : kBwdVectorDot);
+    if (f_box || g_box) count_path(kBwdBox);
+    return true;
   }
 
   // Channel by channel over the tile (any layout of the features; G from gbuf).
@@ -367,12 +427,8 @@ struct Backward {
       std::fill(t.gate.begin(), t.gate.begin() + t.n, T(1));
     const bool need_f = gr.gfeat.has_value(), need_d = gr.gden.has_value();
     gather_g(t);
-    if (vector_c) {  // implies need_f
-      count_path(need_d ? kBwdVectorGradDot : kBwdVectorGrad);
-      if (need_d)
-        vector_pass<true, true>(t, wk.gv.data());
-      else
-        vector_pass<true, false>(t, wk.gv.data());
+    if ((need_f || need_d) && box_pass(wk, need_f, need_d)) {
+      // done: vector loops over C (channel-strided arrays through the tile's boxes)
     } else if (need_f && need_d) {
       count_path(kBwdChannelGradDot);
       channel_pass<true, true>(t);
@@ -391,6 +447,7 @@ struct Backward {
     if (gr.gfeat) zero_planes(*gr.gfeat, b, lo, hi);
     if (gr.gden) zero_planes(*gr.gden, b, lo, hi);
     wk.tile.n = 0;
+    wk.tile.b = b;
   }
 
   // One slab [lo, hi): every contribution to it, in the global item order.

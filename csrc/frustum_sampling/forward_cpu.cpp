@@ -29,9 +29,7 @@ namespace {
 constexpr int64_t kTileX = 16;             // grid tile, voxels along x, y, z
 constexpr int64_t kTileY = 16;
 constexpr int64_t kTileZ = 8;
-constexpr int64_t kBoxMaxCells = 1 << 15;  // channel-strided input: largest box copied (cells)
 constexpr int64_t kPointChunk = 1024;      // points per task
-
 
 // One tile of items, split by how many of their corners are inside the frustum.
 template <typename T>
@@ -41,7 +39,7 @@ struct FwdTile {
   std::vector<int32_t> dhw_full, dhw_part;                   // (d0, h0, w0) per item
   std::vector<T> w_full, w_part, gate_full, gate_part, tmp;  // weights: SoA, [8][cap]
   std::vector<unsigned char> mask_part;
-  int64_t lo[3] = {0, 0, 0}, hi[3] = {-1, -1, -1};  // bounding box of the corners used
+  Box box;  // bounding box of the corners used (kept with track_box)
   // Items in tile order ("slots"): runs of consecutive outputs (one per grid row).
   int64_t nslot = 0, nrun = 0;
   std::vector<int32_t> slot_full, slot_part, slot_zero;
@@ -66,7 +64,7 @@ struct FwdTile {
   }
   void clear() {
     nfull = npart = nzero = nslot = nrun = 0;
-    for (int j = 0; j < 3; ++j) lo[j] = INT64_MAX, hi[j] = -1;
+    box.clear();
   }
   // Start a run of items whose outputs follow each other (stride out.stride[4]).
   void begin_run(int64_t out_off) {
@@ -74,16 +72,6 @@ struct FwdTile {
     run_slot[static_cast<size_t>(nrun)] = nslot;
     run_len[static_cast<size_t>(nrun)] = 0;
     ++nrun;
-  }
-  void extend_box(const Corners& s) {
-    const int64_t i0[3] = {s.d0, s.h0, s.w0};
-    const unsigned lo_bits[3] = {0x0Fu, 0x33u, 0x55u};  // corners at offset 0 along the axis
-    for (int j = 0; j < 3; ++j) {
-      const int64_t a = s.mask & lo_bits[j] ? i0[j] : i0[j] + 1;
-      const int64_t b = s.mask & ~lo_bits[j] & 0xFFu ? i0[j] + 1 : i0[j];
-      lo[j] = std::min(lo[j], a);
-      hi[j] = std::max(hi[j], b);
-    }
   }
 
   // Item with corners s (valid or not) whose output sits at out_off.
@@ -99,7 +87,7 @@ struct FwdTile {
     T w[8];
     corner_weights(s, w);
     const T g = a.density_sample(b, s, w);  // tanh taken in finish()
-    if (track_box) extend_box(s);
+    if (track_box) box.extend(s.d0, s.h0, s.w0, s.mask);
     const bool full = s.mask == 0xFFu;
     const int64_t i = full ? nfull++ : npart++;
     const size_t u = static_cast<size_t>(i);
@@ -275,7 +263,7 @@ void forward_tile_planes(const Args<T>& a, FwdTile<T>& t, const CornerOffsets& c
 // blocks), then gather as for channels-last input into the staging rows.
 // False (nothing done) when the box is large compared to the tile (sparse).
 template <typename T>
-bool forward_tile_box(const Args<T>& a, FwdTile<T>& t, int64_t b, std::vector<T>& box,
+bool forward_tile_box(const Args<T>& a, FwdTile<T>& t, int64_t b, std::vector<T>& buf,
                       T* sbuf, bool gated) {
   const int64_t C = a.C;
   const int64_t used = t.nfull + t.npart;
@@ -283,34 +271,19 @@ bool forward_tile_box(const Args<T>& a, FwdTile<T>& t, int64_t b, std::vector<T>
     forward_tile_cl<T, true>(C, a.feat.data, t, CornerOffsets(0, 0, 0), sbuf, gated);
     return true;
   }
-  const int64_t nd = t.hi[0] - t.lo[0] + 1, nh = t.hi[1] - t.lo[1] + 1,
-                nw = t.hi[2] - t.lo[2] + 1;
-  const int64_t cells = nd * nh * nw;
+  const int64_t cells = t.box.cells();
   if (cells > kBoxMaxCells || cells > 4 * used) return false;
-  box.resize(static_cast<size_t>(cells * C));
-  const View<const T, 5>& F = a.feat;
-  for (int64_t d = 0; d < nd; ++d)
-    for (int64_t h = 0; h < nh; ++h) {
-      T* dst = box.data() + ((d * nh + h) * nw) * C;
-      const T* src = F.ptr(b, 0, t.lo[0] + d, t.lo[1] + h, t.lo[2]);
-      if (F.stride[4] == 1 || nw == 1) {
-        transpose(src, F.stride[1], dst, C, C, nw);
-      } else {
-        for (int64_t c = 0; c < C; ++c)
-          for (int64_t w = 0; w < nw; ++w) dst[w * C + c] = src[c * F.stride[1] + w * F.stride[4]];
-      }
-    }
-  const int64_t sbd = nh * nw * C, sbh = nw * C, sbw = C;
+  buf.resize(static_cast<size_t>(cells * C));
+  load_box(a.feat, b, t.box, buf.data());
   auto rebase = [&](const std::vector<int32_t>& dhw, std::vector<int64_t>& fb, int64_t n) {
     for (int64_t i = 0; i < n; ++i) {
       const int32_t* q = dhw.data() + 3 * i;
-      fb[static_cast<size_t>(i)] =
-          (q[0] - t.lo[0]) * sbd + (q[1] - t.lo[1]) * sbh + (q[2] - t.lo[2]) * sbw;
+      fb[static_cast<size_t>(i)] = t.box.base(q[0], q[1], q[2], C);
     }
   };
   rebase(t.dhw_full, t.fb_full, t.nfull);
   rebase(t.dhw_part, t.fb_part, t.npart);
-  forward_tile_cl<T, true>(C, box.data(), t, CornerOffsets(sbd, sbh, sbw), sbuf, gated);
+  forward_tile_cl<T, true>(C, buf.data(), t, t.box.offsets(C), sbuf, gated);
   return true;
 }
 

@@ -4,40 +4,37 @@
 // frustum_sampling.h; the layouts and the work split here.
 //
 // Layouts: every array is a strided NumPy view (element strides); any strides
-// work (the upstream gradient G included: stride 0 where it is broadcast, e.g. the
-// gradient of out.sum()). Channels-last-3d features (unit channel stride) are the fast path: each
-// corner is C contiguous values, so the gather, the gated store and the backward
-// scatter are vector loops over C. With channel-strided (default NCDHW)
-// features the forward copies each tile's bounding box of the frustum into a
-// small channels-last buffer (8 x 8 transposes; sparse tiles gather plane by
-// plane instead), and channel-strided outputs are staged per tile and written
-// run by run (whole cache lines, non-temporal stores); the backward runs over
-// channel-strided arrays channel by channel (below). No loop touches C pages
-// per item.
+// work (the upstream gradient G included: stride 0 where it is broadcast, e.g.
+// the gradient of out.sum()). Both passes compute with vector loops over C:
+// channels-last-3d arrays (unit channel stride) are used in place, each corner
+// being C contiguous values; channel-strided (default NCDHW) ones go through a
+// small channels-last box of the tile's cells (Box below, 8 x 8 transposes): the
+// forward copies the features' box in, the backward copies the features' box in
+// (for the density gradient) and accumulates the feature gradient's box, then
+// adds it out. A tile whose box would be large compared to its items (sparse)
+// runs plane by plane (forward) or channel by channel (backward) instead.
+// Channel-strided outputs are staged per tile and written run by run (whole
+// cache lines, non-temporal stores). No loop touches C pages per item.
 //
 // Parallelism (parallel_for_dynamic, common/parallel.h: FTZ/DAZ, an exception in a
 // task is rethrown on the calling thread). Forward: one task per tile of items
 // (16 x 16 x 8 voxels, or 1024 points), dynamic schedule; each output element is
-// written once. Backward (a
-// scatter): the D axis of the gradients is cut into fixed slabs of kSlab
-// planes, one task each (dynamic schedule). A task zeroes its slab, then walks,
-// in the global item order, the items that have a corner in it (grid rows: the
-// ix interval that the row's affine depth puts there; points: a stable
-// binning), and adds the contributions of those corners. Every gradient element
-// has one writer and sums its terms in the global item order: bitwise the same
-// result for any thread count, without atomics. The items are taken in tiles
-// of a few thousand. Channels-last feature gradients: item by item, a vector
-// loop over C per corner. Channel-strided (NCDHW) ones: channel by channel over
-// the tile, reusing its weights and bases for every channel, so that one
-// channel's pass touches only the few lines of that channel's planes around the
-// tile's corners; the terms of consecutive items with the same corners are
-// summed before they are added (a fixed grouping: still the same bits for any
-// thread count), and the density gradient's sum_c G_c s_c accumulates in the same
-// pass (per group of items with the same corners, the 8 values F_c[corner] are
-// loaded once per channel; per item, sum_c G_c F_c[corner k] for each corner).
-// Channels-last: a vector reduction over C per corner, next to the scatter. Both
-// write straight into the gradients: the backward's temporaries are the tile's
-// lists.
+// written once. Backward (a scatter): the D axis of the gradients is cut into
+// fixed slabs of kSlab planes, one task each (dynamic schedule). A task zeroes
+// its slab, then walks, in the global item order, the items that have a corner
+// in it (grid rows: the ix interval that the row's affine depth puts there;
+// points: a stable binning), and adds the contributions of those corners. The
+// items are taken in tiles of up to kTileItems, one batch item each. Per tile:
+// G of its items is gathered channels-last once; then item by item, the feature
+// gradient's terms w_k G_c gate are added per corner (a vector loop over C), and
+// the density gradient's sum_c G_c s_c is re-gathered from the features (a vector
+// reduction over C per corner; the forward output is not needed). A feature
+// gradient box is added into the gradient when its tile is done. The sparse
+// fallback runs channel by channel over the tile, reusing its weights and bases
+// for every channel, and sums the terms of consecutive items with the same
+// corners before adding them. Every gradient element has one writer, and its
+// terms are summed in an order fixed by the item order and the tiles: bitwise
+// the same result for any thread count, without atomics.
 #pragma once
 
 #include <pybind11/numpy.h>
@@ -45,6 +42,7 @@
 #include <algorithm>
 #include <array>
 #include <atomic>
+#include <climits>
 #include <cmath>
 #include <cstdint>
 #include <new>
@@ -53,6 +51,7 @@
 #include <vector>
 
 #include "common/array.h"
+#include "common/transpose.h"
 #include "common/vmath.h"
 #include "frustum_sampling/frustum_sampling.h"
 
@@ -61,6 +60,7 @@ namespace frustum_sampling {
 
 constexpr int64_t kTileItems = 2048;  // items per list (a few hundred KB: stays in L2)
 constexpr int64_t kSlab = 4;          // backward: planes per task
+constexpr int64_t kBoxMaxCells = 1 << 15;  // largest box of cells copied channels-last
 
 // Geometry shared by all items of one call.
 struct Geometry {
@@ -378,6 +378,74 @@ inline int64_t item_offset(const V& v, int64_t b, int64_t iz, int64_t iy, int64_
   return b * v.stride[0] + iz * v.stride[2] + iy * v.stride[3] + ix * v.stride[4];
 }
 
+// ----------------------------------------------------------------------------- boxes
+
+// A box of frustum cells of one batch item, [lo, hi] per axis (d, h, w), held
+// channels-last in a buffer: cell (d, h, w) at
+//   ((d - lo_d) nh + (h - lo_h)) nw + (w - lo_w),  C values each.
+// Both passes use one for channel-strided (NCDHW) arrays, so that their inner
+// loops are vector loops over C: the forward copies the tile's box of the
+// features in, the backward also accumulates its feature gradient in one and adds
+// it out.
+struct Box {
+  int64_t lo[3] = {INT64_MAX, INT64_MAX, INT64_MAX}, hi[3] = {-1, -1, -1};
+
+  void clear() {
+    for (int j = 0; j < 3; ++j) lo[j] = INT64_MAX, hi[j] = -1;
+  }
+  // Extend by the corners in `mask` of the stencil at (d0, h0, w0).
+  void extend(int64_t d0, int64_t h0, int64_t w0, unsigned mask) {
+    if (mask == 0) return;
+    const int64_t i0[3] = {d0, h0, w0};
+    const unsigned lo_bits[3] = {0x0Fu, 0x33u, 0x55u};  // corners at offset 0 along the axis
+    for (int j = 0; j < 3; ++j) {
+      const int64_t a = mask & lo_bits[j] ? i0[j] : i0[j] + 1;
+      const int64_t b = mask & ~lo_bits[j] & 0xFFu ? i0[j] + 1 : i0[j];
+      lo[j] = std::min(lo[j], a);
+      hi[j] = std::max(hi[j], b);
+    }
+  }
+  bool empty() const { return hi[0] < lo[0]; }
+  int64_t nd() const { return hi[0] - lo[0] + 1; }
+  int64_t nh() const { return hi[1] - lo[1] + 1; }
+  int64_t nw() const { return hi[2] - lo[2] + 1; }
+  int64_t cells() const { return empty() ? 0 : nd() * nh() * nw(); }
+  // Corner offsets and the offset of corner 0 of the stencil at (d0, h0, w0) (it may
+  // lie outside the box: the offsets are plain integers), in a buffer of C channels.
+  CornerOffsets offsets(int64_t C) const { return CornerOffsets(nh() * nw() * C, nw() * C, C); }
+  int64_t base(int64_t d0, int64_t h0, int64_t w0, int64_t C) const {
+    return (((d0 - lo[0]) * nh() + (h0 - lo[1])) * nw() + (w0 - lo[2])) * C;
+  }
+};
+
+// buf = the box of batch item b of X, channels-last (X channel-strided, any strides:
+// plane rows transposed in 8 x 8 blocks where the w axis has unit stride).
+template <typename T>
+void load_box(const View<const T, 5>& X, int64_t b, const Box& box, T* buf) {
+  const int64_t C = X.size[1], nd = box.nd(), nh = box.nh(), nw = box.nw();
+  for (int64_t d = 0; d < nd; ++d)
+    for (int64_t h = 0; h < nh; ++h) {
+      T* dst = buf + ((d * nh + h) * nw) * C;
+      const T* src = X.ptr(b, 0, box.lo[0] + d, box.lo[1] + h, box.lo[2]);
+      if (X.stride[4] == 1 || nw == 1) {
+        transpose(src, X.stride[1], dst, C, C, nw);
+      } else {
+        for (int64_t c = 0; c < C; ++c)
+          for (int64_t w = 0; w < nw; ++w) dst[w * C + c] = src[c * X.stride[1] + w * X.stride[4]];
+      }
+    }
+}
+
+// The box of batch item b of a dense NCDHW gradient G += buf (channels-last).
+template <typename T>
+void add_box(const T* buf, const Box& box, const View<T, 5>& G, int64_t b) {
+  const int64_t C = G.size[1], nd = box.nd(), nh = box.nh(), nw = box.nw();
+  for (int64_t d = 0; d < nd; ++d)
+    for (int64_t h = 0; h < nh; ++h)
+      transpose_add(buf + ((d * nh + h) * nw) * C, C,
+                    G.ptr(b, 0, box.lo[0] + d, box.lo[1] + h, box.lo[2]), G.stride[1], nw, C);
+}
+
 // ----------------------------------------------------------------------------- test hooks
 
 // frustum_sampling_fail_task: task k of every later forward and backward call
@@ -403,11 +471,13 @@ enum Path : int {
   kBwdGatherFill,            // G with channel stride 0: one value per item
   kBwdGatherTranspose,       // G channel-strided, unit x stride: 8 x 8 transposes
   kBwdGatherStrided,         // G with other strides: element by element
-  kBwdVectorGradDot,         // channels-last dF (+ density gradient): vector over C
-  kBwdVectorGrad,            // channels-last dF alone
-  kBwdChannelGradDot,        // channel-strided dF + density gradient: channel by channel
-  kBwdChannelGrad,           // channel-strided dF alone
-  kBwdChannelDot,            // density gradient alone
+  kBwdVectorGradDot,         // dF and the density gradient: vector loops over C
+  kBwdVectorGrad,            // dF alone: vector loops over C
+  kBwdVectorDot,             // the density gradient alone: vector loops over C
+  kBwdBox,                   // ... through a channels-last box of channel-strided F / dF
+  kBwdChannelGradDot,        // sparse tile, channel-strided: dF + density gradient, by channel
+  kBwdChannelGrad,           // sparse tile, channel-strided: dF alone
+  kBwdChannelDot,            // sparse tile, channel-strided: density gradient alone
   kNumPaths
 };
 
@@ -417,6 +487,7 @@ inline constexpr const char* kPathNames[kNumPaths] = {
     "forward_empty_tile",
     "backward_gather_rows", "backward_gather_fill", "backward_gather_transpose",
     "backward_gather_strided", "backward_vector_grad_dot", "backward_vector_grad",
+    "backward_vector_dot", "backward_box",
     "backward_channel_grad_dot", "backward_channel_grad", "backward_channel_dot"};
 
 inline std::atomic<int64_t> g_path_count[kNumPaths] = {};

@@ -39,9 +39,10 @@ one pass and compute the coordinates in float64 (the samples in the input dtype)
 Layouts: inputs may have any strides. The fastest is channels-last-3d
 (``features.to(memory_format=torch.channels_last_3d)``): every trilinear corner is
 then C contiguous values, so the gather, the gated store and the backward scatter
-are vector loops over C (faster than NCDHW at the KITTI size: see the README table for
-the measured ratios; the NCDHW backward runs channel by channel over tiles of items
-instead).
+are vector loops over C in place. NCDHW arrays go through small channels-last
+copies of each tile's box of frustum cells (transposed in and, for the feature
+gradient, added out), which costs extra passes: see the README table for the
+measured ratios of both layouts at the KITTI size.
 ``frustum_to_voxel`` returns its output in the memory format of ``features``
 (channels-last-3d in, channels-last-3d out; ``sample_frustum`` returns a contiguous
 [B, C, N]), and the input gradients come back in the memory format of the inputs.

@@ -977,6 +977,8 @@ def _path_case(name: str):
     if "behind" in name:  # the first tiles along x lie behind the camera
         grid = VoxelGrid(x=(-12.0, 8.0), y=(-4.0, 4.0), z=(-2.0, 1.5),
                          voxel_size=(0.5, 0.4, 0.5))
+    if "coarse" in name:  # few voxels, far apart in the frustum: sparse backward tiles
+        grid = VoxelGrid(x=(1.5, 9.5), y=(-4.0, 4.0), z=(-2.0, 1.5), voxel_size=2.0)
     gated = "ungated" not in name
     shape = (2, f.shape[1], *grid.shape)
     if "g_strided" in name:
@@ -999,11 +1001,14 @@ def _path_case(name: str):
 
 # case -> the paths (kernel_cpu.h, enum Path) it must run
 PATH_CASES = {
-    "ncdhw": ["forward_box", "backward_gather_transpose", "backward_channel_grad_dot"],
+    "ncdhw": ["forward_box", "backward_gather_transpose", "backward_vector_grad_dot",
+              "backward_box"],
     "ncdhw_ungated_g_strided": ["forward_box", "backward_gather_strided",
-                                "backward_channel_grad"],
-    "ncdhw_density_only": ["backward_channel_dot"],
+                                "backward_vector_grad", "backward_box"],
+    "ncdhw_density_only": ["backward_vector_dot", "backward_box"],
     "ncdhw_behind": ["forward_empty_tile", "forward_box"],
+    "ncdhw_coarse": ["backward_channel_grad_dot"],
+    "ncdhw_coarse_density_only": ["backward_channel_dot"],
     "cl": ["forward_channels_last_rows", "backward_gather_rows", "backward_vector_grad_dot"],
     "cl_ungated_g_sum": ["forward_channels_last_rows", "backward_gather_fill",
                          "backward_vector_grad"],
