@@ -8,7 +8,9 @@ features, and the reference: the authors' way (build the [B, Z, Y, X, 3] grid, c
 F.grid_sample for the features and for the density, tanh, multiply). Rows: forward,
 forward+backward for a random dense upstream gradient, and forward+backward of the
 loss ``out.sum()`` (a broadcast, stride-0 upstream gradient, as a loss that sums the
-voxels gives). ``floor %`` is
+voxels gives), and forward+backward interleaved: each timed call follows a call of
+another column, as in a model, where other big tensors are allocated and freed between
+two calls of the op (fresh pages for its output and gradients). ``floor %`` is
 the time the bytes this op must move once (output + inputs, and the same again for the
 gradients) take at the copy bandwidth measured just before, as a share of cpp's time.
 
@@ -18,6 +20,8 @@ view (LiDAR-like), forward and forward+backward.
 
 from __future__ import annotations
 
+import statistics
+import time
 from typing import Callable, Optional, Union
 
 import torch
@@ -131,6 +135,29 @@ def voxel_nbytes(size: dict, out_numel: int) -> int:
     return 4 * (out_numel + B * (C + 1) * D * H * W)
 
 
+def interleaved_row(grads: dict, gouts: dict, case: str, repeat: int, floor_ms: float) -> Row:
+    """forward+backward as a model sees it: each timed call of a column follows a call of
+    another one (the reference between the cpp calls, a cpp call before each reference
+    call), so that it gets fresh output and gradient pages after other big allocations,
+    not the pages its own previous call just freed. Median of ``repeat`` calls each."""
+    times: dict[str, list[float]] = {k: [] for k in VOXEL_COLUMNS}
+    fast = [k for k, (backend, _) in VOXEL_COLUMNS.items() if backend != "torch"]
+    for i in range(repeat + 1):  # the first round is a warm-up
+        for k in fast:
+            for col in ("reference", k):
+                backend = VOXEL_COLUMNS[col][0]
+                t0 = time.perf_counter()
+                run_voxel(grads[col], backend, gouts[col])
+                if i > 0 and (col != "reference" or k == fast[0]):
+                    times[col].append(time.perf_counter() - t0)
+    vals: dict[str, Optional[float]] = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    for k in fast:
+        vals[f"reference/{k}"] = vals["reference"] / vals[k]
+        vals[f"floor % ({k})"] = 100 * floor_ms / vals[k]
+    return Row("frustum_to_voxel", case, "forward+backward, interleaved", vals, "ms",
+               "each call after a call of another column (the reference between cpp calls)")
+
+
 def rows(quick: bool = False) -> list[Row]:
     size = QUICK if quick else KITTI
     repeat = 2 if quick else 5
@@ -170,6 +197,8 @@ def rows(quick: bool = False) -> list[Row]:
         if bw == "sum":
             note += "; upstream gradient broadcast (stride 0), not read as a dense array"
         out.append(Row("frustum_to_voxel", case, metric, vals, "ms", note))
+    out.append(interleaved_row(grads, gouts, case, ref_repeat, floor_ms=2 * nbytes /
+                               (copy_gbs * 1e9) * 1e3))
     out_mb = 4 * B * C * nz * ny * nx / 2**20
     grad_mb = 4 * B * (C + 1) * size["D"] * size["H"] * size["W"] / 2**20
     for metric, bw, note in (
