@@ -29,11 +29,11 @@ namespace {
 constexpr int64_t kTile = 320;    // backward: pixels per tile (one KITTI feature row)
 constexpr int64_t kPrefetch = 6;  // backward: planes ahead
 
-// sigma(s) and its derivatives for the SDF mode (Laplace CDF, Eq. 3/4), for a
+// sigma(s) and d sigma / ds for the SDF mode (Laplace CDF, Eq. 3/4), for a
 // scalar or a simd vector V of samples.
 template <typename V>
 struct Laplace {
-  V sigma, dsigma_ds, dsigma_dbeta;
+  V sigma, dsigma_ds;
 };
 
 template <typename V, typename S>
@@ -42,17 +42,29 @@ inline Laplace<V> laplace_density(V s, S inv_beta) {
   const V e = vmath::exp_nonpos(a * inv_beta);
   const V ce = (S(0.5) * inv_beta) * e;  // the same rounding as laplace_sigma
   const V sigma = s > S(0) ? ce : inv_beta - ce;
-  const V dsds = -inv_beta * ce;
-  // sigma = g(s/beta)/beta  =>  d sigma / d beta = -(sigma + s dsigma/ds) / beta,
-  // which for s > 0 is -(ce / beta) (1 - s / beta): factored, it has no
-  // cancellation near s = beta; for s <= 0 both terms are >= 0.
-  // For s > 0 near beta, 1 - s / beta cancels: formed in double, where the product
-  // of two floats is exact, so that its rounding does not depend on FMA contraction.
-  const V one_minus =
-      static_cast<V>(1.0 - static_cast<double>(s) * static_cast<double>(inv_beta));
-  const V inner = s > S(0) ? ce * one_minus : sigma + s * dsds;
-  const V dsdb = -inner * inv_beta;
-  return {sigma, dsds, dsdb};
+  return {sigma, -inv_beta * ce};
+}
+
+// d sigma / d beta at the sdf s, in double for either kernel type: s and beta are
+// exact in double and inv_beta = 1 / beta is rounded there, so that every factor of
+// the beta term (exp(-|s| / beta) included) is accurate far below float rounding,
+// whatever the compiler contracts. In float, rounding the exp's argument alone gives
+// exp a relative error of up to |s| / beta units of float roundoff, exp underflows to 0
+// for |s| / beta > 87.3 (vmath returns no subnormals), and 1 / beta rounded to float
+// shifts every term the same way. dL/dbeta, a sum of terms of both signs, magnifies
+// the first and the last; the second drops whole terms, which can be all of a small
+// dL/dbeta (it came out 0).
+// sigma = g(s/beta)/beta  =>  d sigma / d beta = -(sigma + s dsigma/ds) / beta, which
+// for s > 0 is -(ce / beta) (1 - s / beta): factored, its only cancellation near
+// s = beta is in 1 - s / beta, whose error there is that of s * inv_beta in double
+// (the subtraction is exact); for s <= 0 it is
+// -(1/beta - ce (1 + s / beta)) / beta, a sum of terms >= 0 (ce <= 1 / (2 beta)).
+inline double laplace_dsigma_dbeta(double s, double inv_beta) {
+  const double a = s > 0.0 ? -s : s;  // -|s|
+  const double ce = (0.5 * inv_beta) * vmath::exp_nonpos(a * inv_beta);
+  const double inner =
+      s > 0.0 ? ce * (1.0 - s * inv_beta) : inv_beta - ce * (1.0 + s * inv_beta);
+  return -inner * inv_beta;
 }
 
 // sigma(s) alone for a simd vector of samples, as laplace_density computes it:
@@ -385,6 +397,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
                      View<T, 4> grad_field, int num_threads) {
   const int64_t B = in.B, K = in.K, D = in.D, H = in.H, W = in.W;
   const T inv_beta = kSdfMode ? T(1) / in.beta : T(0);
+  const double inv_beta_d = kSdfMode ? 1.0 / static_cast<double>(in.beta) : 0.0;
   std::vector<double> beta_rows(static_cast<size_t>(B * H), 0.0);
   parallel_for(B * H, num_threads, [&](int64_t row) {
     const int64_t b = row / H, h = row % H;
@@ -495,7 +508,7 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
         const int32_t di = static_cast<int32_t>(d);
 #pragma omp simd
         for (int64_t w = 0; w < n; ++w) {
-          Laplace<T> L{f[w], T(1), T(0)};
+          Laplace<T> L{f[w], T(1)};
           if constexpr (kSdfMode) L = laplace_density(f[w], inv_beta);
           const T scale = dt * rn[w];
           const T tau = L.sigma * scale;
@@ -521,7 +534,8 @@ double backward_impl(const Inputs<T>& in, View<const int32_t, 3> kstop,
           wk[w] = Tex * alpha;
           const double gsigma = gtau * static_cast<double>(scale);
           gf[w] = static_cast<T>(gsigma * static_cast<double>(L.dsigma_ds));
-          gbeta[w] += gsigma * static_cast<double>(L.dsigma_dbeta);
+          if constexpr (kSdfMode)
+            gbeta[w] += gsigma * laplace_dsigma_dbeta(static_cast<double>(f[w]), inv_beta_d);
         }
         if (grad_values) {
           for (int64_t c = 0; c < K; ++c) {
