@@ -13,7 +13,8 @@ use, fails under NumPy 2 (it converts the bound with ``int()`` of a 1-element ar
 its relative error grows with |x|, up to about 4e-6 for the transmittance exp(-P) with
 P < 87 (the cutoff), against ~1e-7 for an exactly rounded exp; kept, as the kernels
 are bandwidth-bound, and within the float32 tolerance (1e-5) of the parity tests.
-float64 uses libdevice's accurate exp.
+float64 uses libdevice's accurate exp, and so does the backward's dL/dbeta term, which
+is formed in float64 for float32 inputs too (:func:`_laplace_dsigma_dbeta`).
 """
 
 from __future__ import annotations
@@ -36,15 +37,26 @@ def _neg_expm1(x, u):
 
 @triton.jit
 def _laplace(s, inv_beta):
-    """sigma, d sigma/ds, d sigma/d beta of the Laplace-CDF density."""
+    """sigma and d sigma/ds of the Laplace-CDF density."""
     e = tl.exp(tl.where(s > 0, -s, s) * inv_beta)
     half_e = 0.5 * e
     sigma = inv_beta * tl.where(s > 0, half_e, 1.0 - half_e)
     ce = inv_beta * half_e  # 0 where half_e is: never (inv_beta * inv_beta) x 0 = inf x 0
-    dsds = -inv_beta * ce
-    inner = tl.where(s > 0, ce * (1.0 - s * inv_beta), sigma + s * dsds)
-    dsdb = -inner * inv_beta
-    return sigma, dsds, dsdb
+    return sigma, -inv_beta * ce
+
+
+@triton.jit
+def _laplace_dsigma_dbeta(s, inv_beta):
+    """d sigma/d beta in float64 (s and inv_beta float64; as the C++ kernel's
+    ``laplace_dsigma_dbeta``): every factor of the beta term, exp(-|s|/beta) included, is
+    then accurate far below float32 rounding whether or not the compiler fuses multiply
+    and add, and an exp(-|s|/beta) below float32's smallest normal keeps its precision.
+    d sigma/d beta = -(sigma + s d sigma/ds) / beta: for s > 0 -(ce/beta) (1 - s/beta),
+    factored; for s <= 0 -(1/beta - ce (1 + s/beta)) / beta, a sum of terms >= 0
+    (ce = exp(-|s|/beta) / (2 beta) <= 1/(2 beta))."""
+    ce = (0.5 * inv_beta) * tl.exp(tl.where(s > 0, -s, s) * inv_beta)
+    inner = tl.where(s > 0, ce * (1.0 - s * inv_beta), inv_beta - ce * (1.0 + s * inv_beta))
+    return -inner * inv_beta
 
 
 @triton.jit
@@ -94,7 +106,7 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
         t1 = tl.load(t_ptr + b * (D + 1) + d + 1)
         f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
         if SDF:
-            sigma, _, _ = _laplace(f, inv_beta)
+            sigma, _ = _laplace(f, inv_beta)
         else:
             sigma = f
             neg = neg | (f < 0).to(tl.int32)
@@ -145,18 +157,25 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
                                                                      BK, BLOCK)
     bgd = tl.load(bgd_ptr + b)
     g_d = tl.load(gd_ptr + b * HW + offs, mask=mask, other=0.0)
-    g_ot = tl.load(go_ptr + b * HW + offs, mask=mask, other=0.0) - g_d * bgd
+    g_d64 = g_d.to(tl.float64)
+    g_ot = (tl.load(go_ptr + b * HW + offs, mask=mask, other=0.0).to(tl.float64)
+            - g_d64 * bgd.to(tl.float64))
     g_v = tl.zeros([BK, BLOCK], rn.dtype)
     if HAS_GV:
         g_v = tl.load(gv_ptr + _plane(b, ch[:, None], K, 0, 1, HW) + offs[None, :], mask=vmask,
                       other=0.0)
         bgv = tl.load(bgv_ptr + ch, mask=cmask, other=0.0)
-        g_ot -= tl.sum(g_v * bgv[:, None], axis=0)
+        g_ot -= tl.sum(g_v.to(tl.float64) * bgv.to(tl.float64)[:, None], axis=0)
     kst = tl.load(kstop_ptr + b * HW + offs, mask=mask, other=0)
     pstop = tl.load(pstop_ptr + b * HW + offs, mask=mask, other=0.0)
     run = pstop.to(rn.dtype)  # P_{k+1} as the pair run + run_lo
     run_lo = (pstop - run.to(tl.float64)).to(rn.dtype)
-    R = tl.zeros([BLOCK], rn.dtype)
+    # e_k, R_{k+1}, dL/dtau and dL/dsigma in float64, as in the C++ kernel: dL/dtau_k =
+    # T_{k+1} (e_k - R_{k+1}) is a difference of close numbers, and dL/dbeta sums
+    # dL/dsigma d sigma/d beta over every sample, terms of both signs: in float32 their
+    # rounding (which also depends on multiply-add fusion), magnified, left dL/dbeta less
+    # accurate than the float32 reference's on ill-conditioned cases.
+    R = tl.zeros([BLOCK], tl.float64)
     # T_k behind the stop index: 0 after the cutoff, NaN after a NaN tau (as the
     # reference's weights and gradients are there)
     stopped = mask & (kst < D)
@@ -164,31 +183,32 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     t0_stop = tl.load(t_ptr + b * (D + 1) + kst, mask=stopped, other=0.0)
     t1_stop = tl.load(t_ptr + b * (D + 1) + kst + 1, mask=stopped, other=0.0)
     if SDF:
-        sigma_stop, _, _ = _laplace(f_stop, inv_beta)
+        sigma_stop, _ = _laplace(f_stop, inv_beta)
     else:
         sigma_stop = f_stop
     tau_stop = sigma_stop * ((t1_stop - t0_stop) * rn)
     behind = tl.where(stopped & (tau_stop != tau_stop), float("nan"), 0.0).to(rn.dtype)
     t_next = tl.where(kst == D, tl.exp(-run) * (1.0 - run_lo), behind)  # T_D
     g_beta = tl.zeros([BLOCK], tl.float64)
+    inv_beta64 = 1.0 / tl.load(beta_ptr).to(tl.float64)  # beta is exact in float64
     for i in range(0, D):
         d = D - 1 - i
         t0 = tl.load(t_ptr + b * (D + 1) + d)
         t1 = tl.load(t_ptr + b * (D + 1) + d + 1)
-        e = g_ot + g_d * (0.5 * (t0 + t1))
+        e = g_ot + g_d64 * (0.5 * (t0 + t1)).to(tl.float64)
         if HAS_GW:
-            e += tl.load(gw_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
+            e += tl.load(gw_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask,
+                         other=0.0).to(tl.float64)
         if HAS_GV:
             v = tl.load(values_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :],
                         mask=vmask, other=0.0)
-            e += tl.sum(g_v * v, axis=0)
+            e += tl.sum(g_v.to(tl.float64) * v.to(tl.float64), axis=0)
         f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
         if SDF:
-            sigma, dsds, dsdb = _laplace(f, inv_beta)
+            sigma, dsds = _laplace(f, inv_beta)
         else:
             sigma = f
             dsds = tl.full([BLOCK], 1.0, rn.dtype)
-            dsdb = tl.zeros([BLOCK], rn.dtype)
         scale = (t1 - t0) * rn
         tau = sigma * scale
         E = tl.exp(-tau)
@@ -203,12 +223,14 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
         t_ex = tl.where(active, tl.exp(-tl.where(active, p_hi, 0.0)) * (1.0 - p_lo), behind)
         run = tl.where(active, p_hi, run)
         run_lo = tl.where(active, p_lo, run_lo)
-        g_tau = t_next * (e - R)
-        R = alpha * e + E * R
+        g_tau = t_next.to(tl.float64) * (e - R)
+        R = alpha.to(tl.float64) * e + E.to(tl.float64) * R
         t_next = t_ex
-        g_sigma = g_tau * scale
-        tl.store(grad_f_ptr + _plane(b, 0, 1, d, D, HW) + offs, g_sigma * dsds, mask=mask)
-        g_beta += (g_sigma * dsdb).to(tl.float64)
+        g_sigma = g_tau * scale.to(tl.float64)
+        tl.store(grad_f_ptr + _plane(b, 0, 1, d, D, HW) + offs,
+                 (g_sigma * dsds.to(tl.float64)).to(rn.dtype), mask=mask)
+        if SDF:
+            g_beta += g_sigma * _laplace_dsigma_dbeta(f.to(tl.float64), inv_beta64)
         if WRITE_GV:
             gvo = g_v * (t_ex * alpha)[None, :]
             tl.store(grad_v_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :], gvo,
