@@ -212,15 +212,69 @@ def test_small_shapes(backend, shape):
 def test_cpp_beta_gradient_accuracy(params):
     """dL/dbeta sums terms of both signs over every sample, so it magnifies the rounding
     of dL/dtau = T (e - R), a difference of close numbers. The kernel forms e, R and
-    1 - s / beta in double: then these cases (found by a random search) meet the property
-    test's bound with or without FMA contraction (-ffp-contract=off); with them in float
-    they missed it in both builds (errors 1.0e-5 to 1.4e-5)."""
+    d sigma / d beta in double: then these cases (found by a random search) meet the
+    property test's bound with or without FMA contraction (-ffp-contract=off); with e, R
+    and 1 - s / beta in float they missed it in both builds (errors 1.0e-5 to 1.4e-5)."""
     case = make_case(**params)
     _, grads = render_and_grad(case, "cpp")
     _, ref32 = render_and_grad(case, "torch")
     _, exact = render_and_grad({k: v.double() for k, v in case.items()}, "torch")
     tol = max(TOL32, 4.0 * rel_err(ref32[-1], exact[-1]))
     assert rel_err(grads[-1], exact[-1]) <= tol / 2, (rel_err(grads[-1], exact[-1]), tol)
+
+
+def beta_stress_case(family, seed, *, B=2, K=2, D=8, H=2, W=12, device="cpu"):
+    """float32 inputs on which dL/dbeta is hard to form in float32. beta is log-uniform in
+    [1e-4, 1]; the sdf is u * beta with u, per family:
+
+    - ``underflow``: u in [87.5, 92.5], every exp(-|s|/beta) below float32's smallest
+      normal (exp(-87.3)): a tiny dL/dbeta, all of it from those terms;
+    - ``near_beta``: u within a few % of +-1, where d sigma/d beta, a multiple of
+      1 - |s|/beta outside the surface, cancels;
+    - ``large_ratio``: |u| in [20, 80], where the float32 rounding of s/beta alone moves
+      exp(-|s|/beta) by up to |u| units of roundoff.
+    """
+    g = torch.Generator().manual_seed(seed)
+
+    def rnd(*shape):
+        return torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    beta = 10.0 ** (-4.0 * rnd(()).item())
+    sign = torch.where(rnd(B, D, H, W) < 0.3, -1.0, 1.0)
+    if family == "underflow":
+        u = 87.5 + 5.0 * rnd(B, D, H, W)
+        span = 0.05
+    elif family == "near_beta":
+        u = sign * (1.0 + 0.03 * torch.randn(B, D, H, W, generator=g, dtype=torch.float64))
+        span = 40.0 * beta  # tau of order 1 on every plane
+    elif family == "large_ratio":
+        u = sign * (20.0 + 60.0 * rnd(B, D, H, W))
+        span = 0.05
+    else:
+        raise ValueError(family)
+    t = 2.0 + span * torch.sort(rnd(B, D + 1), dim=1).values
+    case = dict(values=rnd(B, K, D, H, W), t=t, ray_norm=1.0 + 0.2 * rnd(B, H, W),
+                sdf=u * beta, beta=torch.tensor(beta, dtype=torch.float64))
+    return {k: v.to(dtype=torch.float32, device=device) for k, v in case.items()}
+
+
+@pytest.mark.parametrize("backend", FUSED_BACKENDS)
+@pytest.mark.parametrize("family", ["underflow", "near_beta", "large_ratio"])
+def test_beta_gradient_at_least_as_accurate_as_float32_reference(backend, family):
+    """On the stress cases of ``beta_stress_case`` the fused dL/dbeta is within twice the
+    float32 reference's error of the exact (float64) value, plus 1e-6. Both kernels form
+    d sigma/d beta in float64 (its exp included). With it in float32, the cpp kernel
+    returned 0 on every ``underflow`` case, with or without FMA contraction (its float
+    exp flushes exp(-|s|/beta) to 0 there), and the Triton kernel (interpreter) missed
+    it on some; the other two families held before too and guard the change."""
+    for seed in range(6):
+        case = beta_stress_case(family, seed, device=device_for(backend))
+        _, grads = render_and_grad(case, backend)
+        _, ref32 = render_and_grad(case, "torch")
+        _, exact = render_and_grad({k: v.double() for k, v in case.items()}, "torch")
+        assert exact[-1].abs() >= torch.finfo(torch.float32).tiny, seed  # a normal float32
+        err, err32 = rel_err(grads[-1], exact[-1]), rel_err(ref32[-1], exact[-1])
+        assert err <= 2.0 * err32 + 1e-6, (seed, err, err32)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
