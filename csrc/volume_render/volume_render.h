@@ -27,13 +27,19 @@
 // 1/beta^2, the scales of sigma, dsigma/ds and dsigma/dbeta, are finite normal
 // numbers (a subnormal beta would also read as 0 under the kernels' DAZ mode).
 //
+// The entry points below are bound (bind.cpp) as mononerd._C.volume_render_forward /
+// _backward, keyword-only, and called with keywords from mononerd/ops/volume_render.py.
+//
 // Layouts (element strides; the last axis W must have unit stride):
 //   values [B,K,D,H,W] (K may be 0), field [B,D,H,W], t [B,D+1], ray_norm [B,H,W]
 //   bg_value [K], bg_depth [B]; outputs out [B,K,H,W], depth/opacity [B,H,W],
 //   weights [B,D,H,W] (optional), kstop int32 [B,H,W], pstop float64 [B,H,W].
 #pragma once
 
+#include <pybind11/numpy.h>
+
 #include <cstdint>
+#include <optional>
 
 namespace mononerd {
 namespace volume_render {
@@ -61,6 +67,49 @@ template <>
 struct BetaMin<double> {
   static constexpr double value = 1e-150;  // 1/beta^2 = 1e300 < DBL_MAX ~ 1.8e308
 };
+
+namespace py = pybind11;
+
+// Forward: renders every pixel (see above).
+// Args:
+//   values     [B, K, D, H, W] float32 or float64, or None (no values: K = 0)
+//   field      [B, D, H, W] like values: the sdf (mode kSdf) or the density (kDensity)
+//   mode       kSdf (0) or kDensity (1)
+//   beta       SDF mode: >= BetaMin<T> after rounding to T (ignored in density mode)
+//   t          [B, D + 1] plane boundaries;  ray_norm  [B, H, W]
+//   bg_value   [K];  bg_depth  [B]
+//   out_values [B, K, H, W] (None when K = 0), out_depth / out_opacity [B, H, W],
+//   out_weights [B, D, H, W] or None, out_kstop int32 [B, H, W], out_pstop float64
+//              [B, H, W]: written, any strides with a unit W stride
+//   num_threads OpenMP threads (>= 1)
+// Returns whether a density was negative (density mode: an invalid input, which the
+// caller rejects; the outputs are then undefined). Raises ValueError
+// (std::invalid_argument) naming the argument for a wrong dtype, rank or shape, or a
+// too small beta.
+bool forward(const std::optional<py::array>& values, const py::array& field, int mode,
+             double beta, const py::array& t, const py::array& ray_norm,
+             const py::array& bg_value, const py::array& bg_depth,
+             const std::optional<py::array>& out_values, const py::array& out_depth,
+             const py::array& out_opacity, const std::optional<py::array>& out_weights,
+             const py::array& out_kstop, const py::array& out_pstop, int num_threads);
+
+// Backward: the gradients for upstream gradients of the forward's outputs.
+// Args:
+//   values .. bg_depth  as given to forward();  kstop, pstop  the forward's outputs
+//   g_values   [B, K, H, W] or None (no gradient of the rendered values)
+//   g_depth, g_opacity  [B, H, W];  g_weights  [B, D, H, W] or None
+//   grad_values [B, K, D, H, W] or None (not needed);  grad_field  [B, D, H, W]:
+//              overwritten
+//   num_threads OpenMP threads (>= 1)
+// Returns dL/dbeta (0 in density mode); bitwise the same for any num_threads.
+double backward(const std::optional<py::array>& values, const py::array& field, int mode,
+                double beta, const py::array& t, const py::array& ray_norm,
+                const py::array& bg_value, const py::array& bg_depth, const py::array& kstop,
+                const py::array& pstop, const std::optional<py::array>& g_values,
+                const py::array& g_depth, const py::array& g_opacity,
+                const std::optional<py::array>& g_weights,
+                const std::optional<py::array>& grad_values, const py::array& grad_field,
+                int num_threads);
 
 }  // namespace volume_render
 }  // namespace mononerd

@@ -7,8 +7,6 @@
 #include "volume_render/volume_render.h"
 
 #include <pybind11/numpy.h>
-#include <pybind11/pybind11.h>
-#include <pybind11/stl.h>
 
 #include <algorithm>
 #include <limits>
@@ -631,50 +629,33 @@ double backward_typed(const std::optional<py::array>& values, const py::array& f
   return impl(in, ks, ps, gv, gd, go, gw, gvals, gf, num_threads);
 }
 
-bool is_double(const py::array& a) { return a.dtype().is(py::dtype::of<double>()); }
-
 }  // namespace
-}  // namespace volume_render
 
-void bind_volume_render(py::module_& m) {
-  using namespace volume_render;
-  m.def(
-      "volume_render_forward",
-      [](const std::optional<py::array>& values, const py::array& field, int mode, double beta,
-         const py::array& t, const py::array& ray_norm, const py::array& bg_value,
-         const py::array& bg_depth, const std::optional<py::array>& out_values,
-         const py::array& out_depth, const py::array& out_opacity,
-         const std::optional<py::array>& out_weights, const py::array& out_kstop,
-         const py::array& out_pstop, int num_threads) {
-        auto f = is_double(field) ? forward_typed<double> : forward_typed<float>;
-        return f(values, field, mode, beta, t, ray_norm, bg_value, bg_depth, out_values,
-                 out_depth, out_opacity, out_weights, out_kstop, out_pstop, num_threads);
-      },
-      py::arg("values"), py::arg("field"), py::arg("mode"), py::arg("beta"), py::arg("t"),
-      py::arg("ray_norm"), py::arg("bg_value"), py::arg("bg_depth"), py::arg("out_values"),
-      py::arg("out_depth"), py::arg("out_opacity"), py::arg("out_weights"), py::arg("out_kstop"),
-      py::arg("out_pstop"), py::arg("num_threads"),
-      "Fused volume rendering forward (see csrc/volume_render/volume_render.h); returns\n"
-      "whether a density was negative (density mode; an invalid input the caller rejects).");
-  m.def(
-      "volume_render_backward",
-      [](const std::optional<py::array>& values, const py::array& field, int mode, double beta,
-         const py::array& t, const py::array& ray_norm, const py::array& bg_value,
-         const py::array& bg_depth, const py::array& kstop, const py::array& pstop,
-         const std::optional<py::array>& g_values, const py::array& g_depth,
-         const py::array& g_opacity, const std::optional<py::array>& g_weights,
-         const std::optional<py::array>& grad_values, const py::array& grad_field,
-         int num_threads) {
-        auto f = is_double(field) ? backward_typed<double> : backward_typed<float>;
-        return f(values, field, mode, beta, t, ray_norm, bg_value, bg_depth, kstop, pstop,
-                 g_values, g_depth, g_opacity, g_weights, grad_values, grad_field, num_threads);
-      },
-      py::arg("values"), py::arg("field"), py::arg("mode"), py::arg("beta"), py::arg("t"),
-      py::arg("ray_norm"), py::arg("bg_value"), py::arg("bg_depth"), py::arg("kstop"),
-      py::arg("pstop"), py::arg("g_values"), py::arg("g_depth"), py::arg("g_opacity"),
-      py::arg("g_weights"), py::arg("grad_values"), py::arg("grad_field"),
-      py::arg("num_threads"),
-      "Fused volume rendering backward; returns dL/dbeta (0 in density mode).");
+bool forward(const std::optional<py::array>& values, const py::array& field, int mode,
+             double beta, const py::array& t, const py::array& ray_norm,
+             const py::array& bg_value, const py::array& bg_depth,
+             const std::optional<py::array>& out_values, const py::array& out_depth,
+             const py::array& out_opacity, const std::optional<py::array>& out_weights,
+             const py::array& out_kstop, const py::array& out_pstop, int num_threads) {
+  const bool f64 = field.dtype().is(py::dtype::of<double>());
+  return (f64 ? forward_typed<double> : forward_typed<float>)(
+      values, field, mode, beta, t, ray_norm, bg_value, bg_depth, out_values, out_depth,
+      out_opacity, out_weights, out_kstop, out_pstop, num_threads);
 }
 
+double backward(const std::optional<py::array>& values, const py::array& field, int mode,
+                double beta, const py::array& t, const py::array& ray_norm,
+                const py::array& bg_value, const py::array& bg_depth, const py::array& kstop,
+                const py::array& pstop, const std::optional<py::array>& g_values,
+                const py::array& g_depth, const py::array& g_opacity,
+                const std::optional<py::array>& g_weights,
+                const std::optional<py::array>& grad_values, const py::array& grad_field,
+                int num_threads) {
+  const bool f64 = field.dtype().is(py::dtype::of<double>());
+  return (f64 ? backward_typed<double> : backward_typed<float>)(
+      values, field, mode, beta, t, ray_norm, bg_value, bg_depth, kstop, pstop, g_values,
+      g_depth, g_opacity, g_weights, grad_values, grad_field, num_threads);
+}
+
+}  // namespace volume_render
 }  // namespace mononerd

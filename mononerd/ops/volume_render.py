@@ -133,10 +133,12 @@ def _fused_forward(values: Optional[Tensor], field: Tensor, sdf_mode: bool, beta
     pstop = torch.empty((B, H, W), dtype=torch.float64)
     a = _ext.as_array
     negative = _ext.ext().volume_render_forward(
-        a(values), a(field), 0 if sdf_mode else 1, float(beta) if sdf_mode else 1.0, a(t),
-        a(ray_norm), a(bg_value), a(bg_depth), a(out_v) if K > 0 else None, a(depth),
-        a(opacity), a(weights) if return_weights else None, a(kstop), a(pstop),
-        _ext.num_threads())
+        values=a(values), field=a(field), mode=0 if sdf_mode else 1,
+        beta=float(beta) if sdf_mode else 1.0, t=a(t), ray_norm=a(ray_norm),
+        bg_value=a(bg_value), bg_depth=a(bg_depth), out_values=a(out_v) if K > 0 else None,
+        out_depth=a(depth), out_opacity=a(opacity),
+        out_weights=a(weights) if return_weights else None, out_kstop=a(kstop),
+        out_pstop=a(pstop), num_threads=_ext.num_threads())
     if negative:
         _negative_density(field)
     return out_v, depth, opacity, weights, kstop, pstop
@@ -175,10 +177,12 @@ def _fused_backward(values: Optional[Tensor], field: Tensor, sdf_mode: bool, bet
     grad_f = torch.empty_like(field, memory_format=torch.contiguous_format)
     a = _ext.as_array
     gb = _ext.ext().volume_render_backward(
-        a(values), a(field), 0 if sdf_mode else 1, float(beta) if sdf_mode else 1.0, a(t),
-        a(ray_norm), a(bg_value), a(bg_depth), a(kstop), a(pstop), a(g_values), a(g_depth),
-        a(g_opacity), a(g_weights), a(grad_v) if write_gv else None, a(grad_f),
-        _ext.num_threads())
+        values=a(values), field=a(field), mode=0 if sdf_mode else 1,
+        beta=float(beta) if sdf_mode else 1.0, t=a(t), ray_norm=a(ray_norm),
+        bg_value=a(bg_value), bg_depth=a(bg_depth), kstop=a(kstop), pstop=a(pstop),
+        g_values=a(g_values), g_depth=a(g_depth), g_opacity=a(g_opacity),
+        g_weights=a(g_weights), grad_values=a(grad_v) if write_gv else None,
+        grad_field=a(grad_f), num_threads=_ext.num_threads())
     return grad_v, grad_f, torch.tensor(gb, dtype=field.dtype)
 
 
@@ -237,7 +241,24 @@ _fused_forward.register_autograd(_backward, setup_context=_setup_context)
 # --------------------------------------------------------------------------- public op
 
 
-def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backend):
+class _Render(NamedTuple):
+    """The validated arguments of one call (``_validate``): the field (sdf or density),
+    beta in its dtype (ones in density mode), the background as tensors, the resolved
+    backend."""
+
+    values: Optional[Tensor]
+    t: Tensor
+    ray_norm: Tensor
+    field: Tensor
+    sdf_mode: bool
+    beta: Tensor
+    bg_value: Tensor
+    bg_depth: Tensor
+    backend: str
+
+
+def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backend) -> _Render:
+    """The arguments of :func:`volume_render`, checked (one exception per mistake)."""
     if (sdf is None) == (density is None):
         raise ValueError(f"{_OP}: give exactly one of sdf [B, D, H, W] (with beta) or "
                          f"density [B, D, H, W]")
@@ -299,7 +320,7 @@ def _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backe
     else:
         raise TypeError(f"{_OP}: bg_depth must be a float or None, got {type(bg_depth).__name__}")
     resolved = _ext.resolve_backend(backend, device, _OP)
-    return values, t, ray_norm, field, sdf is not None, beta, bg, bgd, resolved
+    return _Render(values, t, ray_norm, field, sdf is not None, beta, bg, bgd, resolved)
 
 
 def _check_values(t: Tensor, ray_norm: Tensor) -> None:
@@ -376,9 +397,10 @@ def volume_render(values: Optional[Tensor], t: Tensor, ray_norm: Tensor, *,
     """
     if not isinstance(return_weights, bool):
         raise TypeError(f"{_OP}: return_weights must be a bool")
-    values, t, ray_norm, field, sdf_mode, beta, bg, bgd, be = _validate(
-        values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backend)
-    t, ray_norm, bgd = t.detach(), ray_norm.detach(), bgd.detach()
+    v = _validate(values, t, ray_norm, sdf, beta, density, bg_value, bg_depth, backend)
+    values, field, sdf_mode, beta, bg, be = (v.values, v.field, v.sdf_mode, v.beta, v.bg_value,
+                                             v.backend)
+    t, ray_norm, bgd = v.t.detach(), v.ray_norm.detach(), v.bg_depth.detach()
     if field.numel() == 0:  # no ray (B, H or W = 0): the reference returns the empty outputs
         be = "torch"
     if be == "torch":

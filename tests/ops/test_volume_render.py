@@ -583,17 +583,26 @@ def test_beta_is_checked_after_the_cast(backend):
                       beta=torch.tensor(1e-300, dtype=torch.float64), backend=backend)
 
 
-def test_kernel_rejects_too_small_beta():
+def _kernel_forward_args(**over):
+    """Keyword arguments of a valid _C.volume_render_forward call (B=1, D=2, H=2, W=3, no
+    values), with `over` replacing some."""
     import numpy as np
 
-    args = lambda beta: (None, np.zeros((1, 2, 2, 3), np.float32), 0, beta,  # noqa: E731
-                         np.zeros((1, 3), np.float32), np.ones((1, 2, 3), np.float32),
-                         np.zeros(0, np.float32), np.zeros(1, np.float32), None,
-                         np.zeros((1, 2, 3), np.float32), np.zeros((1, 2, 3), np.float32), None,
-                         np.zeros((1, 2, 3), np.int32), np.zeros((1, 2, 3)), 1)
+    kw = dict(values=None, field=np.zeros((1, 2, 2, 3), np.float32), mode=0, beta=1.0,
+              t=np.zeros((1, 3), np.float32), ray_norm=np.ones((1, 2, 3), np.float32),
+              bg_value=np.zeros(0, np.float32), bg_depth=np.zeros(1, np.float32),
+              out_values=None, out_depth=np.zeros((1, 2, 3), np.float32),
+              out_opacity=np.zeros((1, 2, 3), np.float32), out_weights=None,
+              out_kstop=np.zeros((1, 2, 3), np.int32), out_pstop=np.zeros((1, 2, 3)),
+              num_threads=1)
+    kw.update(over)
+    return kw
+
+
+def test_kernel_rejects_too_small_beta():
     with pytest.raises(ValueError, match="beta: must be >= 1e-18"):
-        _C.volume_render_forward(*args(1e-39))
-    _C.volume_render_forward(*args(1e-18))
+        _C.volume_render_forward(**_kernel_forward_args(beta=1e-39))
+    _C.volume_render_forward(**_kernel_forward_args(beta=1e-18))
 
 
 def test_constants_match_the_cpp_header():
@@ -787,22 +796,16 @@ def test_cpp_rejects_non_cpu_and_triton_needs_cuda_or_interpreter(monkeypatch):
 
 
 def test_kernel_validates_itself():
-    """The C++ entry points check shapes and dtypes on their own (no crash on misuse)."""
+    """The C++ entry points check shapes and dtypes on their own (no crash on misuse), and
+    take keywords only (the header is the contract)."""
     import numpy as np
 
-    f = np.zeros((1, 2, 2, 3), np.float32)
     with pytest.raises(ValueError, match="t: dimension 1"):
-        _C.volume_render_forward(None, f, 0, 1.0, np.zeros((1, 2), np.float32),
-                                 np.ones((1, 2, 3), np.float32), np.zeros(0, np.float32),
-                                 np.zeros(1, np.float32), None, np.zeros((1, 2, 3), np.float32),
-                                 np.zeros((1, 2, 3), np.float32), None,
-                                 np.zeros((1, 2, 3), np.int32), np.zeros((1, 2, 3)), 1)
+        _C.volume_render_forward(**_kernel_forward_args(t=np.zeros((1, 2), np.float32)))
     with pytest.raises(ValueError, match="expected dtype float32"):
-        _C.volume_render_forward(None, f, 0, 1.0, np.zeros((1, 3)),
-                                 np.ones((1, 2, 3), np.float32), np.zeros(0, np.float32),
-                                 np.zeros(1, np.float32), None, np.zeros((1, 2, 3), np.float32),
-                                 np.zeros((1, 2, 3), np.float32), None,
-                                 np.zeros((1, 2, 3), np.int32), np.zeros((1, 2, 3)), 1)
+        _C.volume_render_forward(**_kernel_forward_args(t=np.zeros((1, 3))))
+    with pytest.raises(TypeError):
+        _C.volume_render_forward(*_kernel_forward_args().values())
 
 
 # ----------------------------------------------------------------------------- vector math
