@@ -12,9 +12,8 @@
 
 namespace mononerd {
 
-// dst[j * dld + i] = src[i * sld + j] for i < rows, j < cols (unit strides along
-// the rows of both); 8 x 8 AVX blocks for float.
 #if defined(__AVX__)
+// One 8 x 8 block of floats: d[j * dld + i] = s[i * sld + j] for i, j < 8.
 inline void transpose8x8(const float* s, int64_t sld, float* d, int64_t dld) {
   const __m256 r0 = _mm256_loadu_ps(s), r1 = _mm256_loadu_ps(s + sld);
   const __m256 r2 = _mm256_loadu_ps(s + 2 * sld), r3 = _mm256_loadu_ps(s + 3 * sld);
@@ -39,51 +38,52 @@ inline void transpose8x8(const float* s, int64_t sld, float* d, int64_t dld) {
 }
 #endif
 
-template <typename T>
-void transpose(const T* src, int64_t sld, T* dst, int64_t dld, int64_t rows, int64_t cols) {
+// dst[j * dld + i] = src[i * sld + j] (kAdd: +=) for i < rows, j < cols (unit
+// strides along the rows of both); 8 x 8 AVX blocks for float.
+template <bool kAdd, typename T>
+void transpose_into(const T* src, int64_t sld, T* dst, int64_t dld, int64_t rows,
+                    int64_t cols) {
+  auto put = [](T& d, T v) {
+    if constexpr (kAdd)
+      d += v;
+    else
+      d = v;
+  };
   int64_t i0 = 0;
 #if defined(__AVX__)
-  if (std::is_same<T, float>::value) {
-    const float* s = reinterpret_cast<const float*>(src);
-    float* d = reinterpret_cast<float*>(dst);
-    for (; i0 + 8 <= rows; i0 += 8) {
-      int64_t j0 = 0;
-      for (; j0 + 8 <= cols; j0 += 8) transpose8x8(s + i0 * sld + j0, sld, d + j0 * dld + i0, dld);
-      for (int64_t j = j0; j < cols; ++j)
-        for (int64_t i = i0; i < i0 + 8; ++i) d[j * dld + i] = s[i * sld + j];
-    }
-  }
-#endif
-  for (int64_t j = 0; j < cols; ++j)
-    for (int64_t i = i0; i < rows; ++i) dst[j * dld + i] = src[i * sld + j];
-}
-
-// dst[j * dld + i] += src[i * sld + j] for i < rows, j < cols (the transpose of
-// src added into dst); 8 x 8 AVX blocks for float.
-template <typename T>
-void transpose_add(const T* src, int64_t sld, T* dst, int64_t dld, int64_t rows, int64_t cols) {
-  int64_t i0 = 0;
-#if defined(__AVX__)
-  if (std::is_same<T, float>::value) {
-    const float* s = reinterpret_cast<const float*>(src);
-    float* d = reinterpret_cast<float*>(dst);
+  if constexpr (std::is_same<T, float>::value) {
     alignas(32) float blk[64];
     for (; i0 + 8 <= rows; i0 += 8) {
       int64_t j0 = 0;
       for (; j0 + 8 <= cols; j0 += 8) {
-        transpose8x8(s + i0 * sld + j0, sld, blk, 8);
-        for (int j = 0; j < 8; ++j) {
-          float* q = d + (j0 + j) * dld + i0;
-          _mm256_storeu_ps(q, _mm256_add_ps(_mm256_loadu_ps(q), _mm256_load_ps(blk + 8 * j)));
+        if constexpr (kAdd) {
+          transpose8x8(src + i0 * sld + j0, sld, blk, 8);
+          for (int j = 0; j < 8; ++j) {
+            float* q = dst + (j0 + j) * dld + i0;
+            _mm256_storeu_ps(q, _mm256_add_ps(_mm256_loadu_ps(q), _mm256_load_ps(blk + 8 * j)));
+          }
+        } else {
+          transpose8x8(src + i0 * sld + j0, sld, dst + j0 * dld + i0, dld);
         }
       }
       for (int64_t j = j0; j < cols; ++j)
-        for (int64_t i = i0; i < i0 + 8; ++i) d[j * dld + i] += s[i * sld + j];
+        for (int64_t i = i0; i < i0 + 8; ++i) put(dst[j * dld + i], src[i * sld + j]);
     }
   }
 #endif
   for (int64_t j = 0; j < cols; ++j)
-    for (int64_t i = i0; i < rows; ++i) dst[j * dld + i] += src[i * sld + j];
+    for (int64_t i = i0; i < rows; ++i) put(dst[j * dld + i], src[i * sld + j]);
+}
+
+template <typename T>
+void transpose(const T* src, int64_t sld, T* dst, int64_t dld, int64_t rows, int64_t cols) {
+  transpose_into<false>(src, sld, dst, dld, rows, cols);
+}
+
+// The transpose of src added into dst.
+template <typename T>
+void transpose_add(const T* src, int64_t sld, T* dst, int64_t dld, int64_t rows, int64_t cols) {
+  transpose_into<true>(src, sld, dst, dld, rows, cols);
 }
 
 }  // namespace mononerd
