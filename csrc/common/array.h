@@ -1,5 +1,7 @@
 // Zero-copy strided views of NumPy arrays (CPU torch tensors cross the
-// boundary as `tensor.numpy()`), with dtype/rank checks that raise ValueError.
+// boundary as `tensor.numpy()`), with dtype/rank/shape checks that raise
+// ValueError and layout tests; and the kernels' two macros (a debug-build
+// bounds check, a forced inline).
 #pragma once
 
 #include <pybind11/numpy.h>

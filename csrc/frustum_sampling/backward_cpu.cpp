@@ -135,8 +135,8 @@ struct BwdWork {
   BwdTile<T> tile;
   RowBuffer rows;
   std::vector<T> gv;          // [C]
-  Box fbox, gbox;             // channel-strided F and dF: the tile's boxes (box pass)
-  std::vector<T> fbuf, gbuf;  // their channels-last copies [cells][C]
+  Box fbox, dfbox;                 // channel-strided F and dF: the tile's boxes (box pass)
+  std::vector<T> fbox_buf, dfbox_buf;  // their channels-last copies [cells][C]
   BwdWork(int64_t cap, int64_t nx, int64_t C)
       : tile(cap, C), rows(nx), gv(static_cast<size_t>(C)) {}
 };
@@ -295,32 +295,25 @@ struct Backward {
     const bool f_box = need_d && C > 1 && a.feat.stride[1] != 1;
     const bool g_box = need_f && C > 1 && gr.gfeat->stride[1] != 1;
     wk.fbox.clear();
-    wk.gbox.clear();
+    wk.dfbox.clear();
     for (int64_t i = 0; i < n; ++i) {
       const int64_t* q = t.dhw.data() + 3 * i;
       if (f_box) wk.fbox.extend(q[0], q[1], q[2], t.mask[static_cast<size_t>(i)]);
-      if (g_box) wk.gbox.extend(q[0], q[1], q[2], t.slab_mask[static_cast<size_t>(i)]);
+      if (g_box) wk.dfbox.extend(q[0], q[1], q[2], t.slab_mask[static_cast<size_t>(i)]);
     }
-    const int64_t limit = std::min(kBoxMaxCells, 4 * n);
-    if (wk.fbox.cells() > limit || wk.gbox.cells() > limit) return false;
+    if (!wk.fbox.worth_copying(n) || !wk.dfbox.worth_copying(n)) return false;
     Site<const T> f{a.feat.data, t.fb.data(), cof};
     Site<T> g{need_f ? gr.gfeat->data : nullptr, t.gfb.data(), cog};
     if (f_box) {
-      wk.fbuf.resize(static_cast<size_t>(wk.fbox.cells() * C));
-      load_box(a.feat, t.b, wk.fbox, wk.fbuf.data());
-      for (int64_t i = 0; i < n; ++i) {
-        const int64_t* q = t.dhw.data() + 3 * i;
-        t.fb[static_cast<size_t>(i)] = wk.fbox.base(q[0], q[1], q[2], C);
-      }
-      f = Site<const T>{wk.fbuf.data(), t.fb.data(), wk.fbox.offsets(C)};
+      wk.fbox_buf.resize(static_cast<size_t>(wk.fbox.cells() * C));
+      load_box(a.feat, t.b, wk.fbox, wk.fbox_buf.data());
+      wk.fbox.rebase(t.dhw.data(), n, C, t.fb.data());
+      f = Site<const T>{wk.fbox_buf.data(), t.fb.data(), wk.fbox.offsets(C)};
     }
     if (g_box) {
-      wk.gbuf.assign(static_cast<size_t>(wk.gbox.cells() * C), T(0));
-      for (int64_t i = 0; i < n; ++i) {
-        const int64_t* q = t.dhw.data() + 3 * i;
-        t.gfb[static_cast<size_t>(i)] = wk.gbox.base(q[0], q[1], q[2], C);
-      }
-      g = Site<T>{wk.gbuf.data(), t.gfb.data(), wk.gbox.offsets(C)};
+      wk.dfbox_buf.assign(static_cast<size_t>(wk.dfbox.cells() * C), T(0));
+      wk.dfbox.rebase(t.dhw.data(), n, C, t.gfb.data());
+      g = Site<T>{wk.dfbox_buf.data(), t.gfb.data(), wk.dfbox.offsets(C)};
     }
     if (need_f && need_d)
       vector_pass<true, true>(t, wk.gv.data(), f, g);
@@ -328,7 +321,7 @@ struct Backward {
       vector_pass<true, false>(t, wk.gv.data(), f, g);
     else
       vector_pass<false, true>(t, wk.gv.data(), f, g);
-    if (g_box && !wk.gbox.empty()) add_box(wk.gbuf.data(), wk.gbox, *gr.gfeat, t.b);
+    if (g_box) add_box(wk.dfbox_buf.data(), wk.dfbox, *gr.gfeat, t.b);
     count_path(need_f ? (need_d ? kBwdVectorGradDot : kBwdVectorGrad) : kBwdVectorDot);
     if (f_box || g_box) count_path(kBwdBox);
     return true;

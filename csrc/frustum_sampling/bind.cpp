@@ -19,12 +19,7 @@ void bind_frustum_sampling(py::module_& m) {
              return fs::Sampling{grid_shape, origin, step, image_size, depth_range};
            }),
            py::kw_only(), py::arg("grid_shape"), py::arg("origin"), py::arg("step"),
-           py::arg("image_size"), py::arg("depth_range"))
-      .def_readonly("grid_shape", &fs::Sampling::grid_shape)
-      .def_readonly("origin", &fs::Sampling::origin)
-      .def_readonly("step", &fs::Sampling::step)
-      .def_readonly("image_size", &fs::Sampling::image_size)
-      .def_readonly("depth_range", &fs::Sampling::depth_range);
+           py::arg("image_size"), py::arg("depth_range"));
   m.def("frustum_sampling_forward", &fs::forward, py::kw_only(), py::arg("features"),
         py::arg("density"), py::arg("mats"), py::arg("points"), py::arg("sampling"),
         py::arg("out"), py::arg("num_threads"),

@@ -5,7 +5,6 @@
 #include <pybind11/numpy.h>
 
 #include <algorithm>
-#include <climits>
 #include <cstdint>
 #include <cstring>
 #include <type_traits>
@@ -271,18 +270,11 @@ bool forward_tile_box(const Args<T>& a, FwdTile<T>& t, int64_t b, std::vector<T>
     forward_tile_cl<T, true>(C, a.feat.data, t, CornerOffsets(0, 0, 0), sbuf, gated);
     return true;
   }
-  const int64_t cells = t.box.cells();
-  if (cells > kBoxMaxCells || cells > 4 * used) return false;
-  buf.resize(static_cast<size_t>(cells * C));
+  if (!t.box.worth_copying(used)) return false;
+  buf.resize(static_cast<size_t>(t.box.cells() * C));
   load_box(a.feat, b, t.box, buf.data());
-  auto rebase = [&](const std::vector<int32_t>& dhw, std::vector<int64_t>& fb, int64_t n) {
-    for (int64_t i = 0; i < n; ++i) {
-      const int32_t* q = dhw.data() + 3 * i;
-      fb[static_cast<size_t>(i)] = t.box.base(q[0], q[1], q[2], C);
-    }
-  };
-  rebase(t.dhw_full, t.fb_full, t.nfull);
-  rebase(t.dhw_part, t.fb_part, t.npart);
+  t.box.rebase(t.dhw_full.data(), t.nfull, C, t.fb_full.data());
+  t.box.rebase(t.dhw_part.data(), t.npart, C, t.fb_part.data());
   forward_tile_cl<T, true>(C, buf.data(), t, t.box.offsets(C), sbuf, gated);
   return true;
 }

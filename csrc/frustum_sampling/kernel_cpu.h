@@ -254,7 +254,6 @@ struct Args {
   Geometry geo;
   CornerOffsets den_offsets{0, 0, 0};
 
-  int64_t rows() const { return B * NZ * NY; }
   // Linear forms (h0, h1, h2, zc) of grid row (b, iz, iy): c[j] + ix * e[j].
   inline void row_lin(int64_t b, int64_t iz, int64_t iy, double* c, double* e) const {
     const double* m = q.data() + 16 * b;
@@ -313,8 +312,8 @@ struct RowBuffer {
 
 template <typename T>
 inline Args<T> make_args(const py::array& features, const std::optional<py::array>& density,
-                  const py::array& mats, const std::optional<py::array>& points,
-                  const Sampling& sampling) {
+                         const py::array& mats, const std::optional<py::array>& points,
+                         const Sampling& sampling) {
   const auto& [grid_shape, origin, step, image_size, depth_range] = sampling;
   Args<T> a;
   a.feat = view<const T, 5>(features, "features");
@@ -416,6 +415,16 @@ struct Box {
   int64_t base(int64_t d0, int64_t h0, int64_t w0, int64_t C) const {
     return (((d0 - lo[0]) * nh() + (h0 - lo[1])) * nw() + (w0 - lo[2])) * C;
   }
+  // base[i] = the offset in the box of item i, whose corner 0 is at dhw[3i .. 3i + 2].
+  template <typename I>
+  void rebase(const I* dhw, int64_t n, int64_t C, int64_t* out) const {
+    for (int64_t i = 0; i < n; ++i) out[i] = base(dhw[3 * i], dhw[3 * i + 1], dhw[3 * i + 2], C);
+  }
+  // Whether copying the box pays for a tile of `items` items: not larger than
+  // kBoxMaxCells cells, nor than 4 cells per item (else the tile is sparse).
+  bool worth_copying(int64_t items) const {
+    return cells() <= std::min(kBoxMaxCells, 4 * items);
+  }
 };
 
 // buf = the box of batch item b of X, channels-last (X channel-strided, any strides:
@@ -481,7 +490,7 @@ enum Path : int {
   kNumPaths
 };
 
-inline constexpr const char* kPathNames[kNumPaths] = {
+inline constexpr const char* kPathNames[] = {
     "forward_channels_last_rows", "forward_channels_last_direct",
     "forward_channels_last_to_strided", "forward_box", "forward_sparse_tile", "forward_one_channel",
     "forward_empty_tile",
@@ -489,6 +498,7 @@ inline constexpr const char* kPathNames[kNumPaths] = {
     "backward_gather_strided", "backward_vector_grad_dot", "backward_vector_grad",
     "backward_vector_dot", "backward_box",
     "backward_channel_grad_dot", "backward_channel_grad", "backward_channel_dot"};
+static_assert(sizeof(kPathNames) / sizeof(kPathNames[0]) == kNumPaths, "one name per Path");
 
 inline std::atomic<int64_t> g_path_count[kNumPaths] = {};
 

@@ -308,12 +308,12 @@ def _new_out(features: Tensor, points: Optional[Tensor], grid_shape: Sequence[in
                        device=features.device, memory_format=fmt)
 
 
-def _sampling(C, grid_shape, origin, step, image_size, depth_range):
+def _sampling(ext, grid_shape, origin, step, image_size, depth_range):
     """The geometry of a call as the C++ entry points take it (``csrc/frustum_sampling/
     frustum_sampling.h``, ``Sampling``)."""
-    return C.FrustumSampling(grid_shape=tuple(grid_shape), origin=tuple(origin),
-                             step=tuple(step), image_size=tuple(image_size),
-                             depth_range=tuple(depth_range))
+    return ext.FrustumSampling(grid_shape=tuple(grid_shape), origin=tuple(origin),
+                               step=tuple(step), image_size=tuple(image_size),
+                               depth_range=tuple(depth_range))
 
 
 @torch.library.custom_op("mononerd::frustum_sampling_fwd", mutates_args=())
@@ -329,10 +329,10 @@ def _fused_forward(features: Tensor, density: Optional[Tensor], mats: Tensor,
 
         tri.forward(features, density, mats, points, origin, step, image_size, depth_range, out)
         return out
-    a, C = _ext.as_array, _ext.ext()
-    C.frustum_sampling_forward(
+    a, ext = _ext.as_array, _ext.ext()
+    ext.frustum_sampling_forward(
         features=a(features), density=a(density), mats=a(mats), points=a(points),
-        sampling=_sampling(C, grid_shape, origin, step, image_size, depth_range), out=a(out),
+        sampling=_sampling(ext, grid_shape, origin, step, image_size, depth_range), out=a(out),
         num_threads=_ext.num_threads())
     return out
 
@@ -368,10 +368,10 @@ def _fused_backward(g_out: Tensor, features: Tensor,
                      depth_range, grad_f if need_features else None,
                      grad_d if need_density else None)
         return grad_f, grad_d
-    a, C = _ext.as_array, _ext.ext()
-    C.frustum_sampling_backward(
+    a, ext = _ext.as_array, _ext.ext()
+    ext.frustum_sampling_backward(
         features=a(features), density=a(density), mats=a(mats), points=a(points),
-        sampling=_sampling(C, grid_shape, origin, step, image_size, depth_range),
+        sampling=_sampling(ext, grid_shape, origin, step, image_size, depth_range),
         g_out=a(g_out), grad_features=a(grad_f) if need_features else None,
         grad_density=a(grad_d) if need_density else None, num_threads=_ext.num_threads())
     return grad_f, grad_d
