@@ -65,6 +65,6 @@ def build_teacher(cfg: Config, factory: Union[str, ModelFactory], device=None) -
     See :class:`mononerd.models.MonoNeRD` for what ``teacher(batch)`` must return."""
     teacher = resolve_model_factory(factory)(cfg)
     if not isinstance(teacher, torch.nn.Module):
-        raise TypeError(f"the teacher factory {factory!r} returned {type(teacher).__name__}, "
-                        f"not a torch.nn.Module")
+        raise ValueError(f"the teacher factory {factory!r} returned "
+                         f"{type(teacher).__name__}, not a torch.nn.Module")
     return teacher.to(device).eval().requires_grad_(False)

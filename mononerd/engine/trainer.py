@@ -455,8 +455,7 @@ def run_cli(args: argparse.Namespace) -> int:
                     overwrite=args.overwrite, teacher_factory=args.teacher)  # fmt: skip
     except KeyboardInterrupt:
         return 130
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError,
-            TypeError) as exc:
+    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
         print(f"mononerd train: error: {exc}", file=sys.stderr)
         return 1
     print(f"trained to step {res['step']} ({res['seconds']:.1f} s of training); "

@@ -9,15 +9,12 @@ them and can be captured in a CUDA graph).
 from __future__ import annotations
 
 import contextlib
-from collections import OrderedDict
+import functools
 from typing import Sequence
 
 import torch
 
 __all__ = ["constant", "device_guard"]
-
-_CACHE: OrderedDict = OrderedDict()
-_CACHE_SIZE = 256
 
 
 def device_guard(t: torch.Tensor):
@@ -32,13 +29,9 @@ def constant(values: Sequence[float], dtype: torch.dtype, device: torch.device) 
     """A 1-D tensor of ``values`` on ``device``, created once per (values, dtype, device)
     and then reused (the kernels only read it; the least recently used of more than
     256 are dropped)."""
-    key = (tuple(float(v) for v in values), dtype, torch.device(device))
-    t = _CACHE.get(key)
-    if t is None:
-        t = torch.tensor(key[0], dtype=dtype, device=device)
-        _CACHE[key] = t
-        if len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    else:
-        _CACHE.move_to_end(key)
-    return t
+    return _constant(tuple(float(v) for v in values), dtype, torch.device(device))
+
+
+@functools.lru_cache(maxsize=256)
+def _constant(values: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.tensor(values, dtype=dtype, device=device)
