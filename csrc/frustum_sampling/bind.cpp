@@ -10,7 +10,9 @@ namespace mononerd {
 
 void bind_frustum_sampling(py::module_& m) {
   namespace fs = frustum_sampling;
-  py::class_<fs::Sampling>(m, "FrustumSampling",
+  // module_local: the baseline and the AVX-512 module both bind this C++ type; a
+  // global registration would make the second import fail.
+  py::class_<fs::Sampling>(m, "FrustumSampling", py::module_local(),
                            "The geometry of one frustum sampling call (frustum_sampling.h).")
       .def(py::init([](const std::array<int64_t, 3>& grid_shape,
                        const std::array<double, 3>& origin, const std::array<double, 3>& step,

@@ -87,6 +87,31 @@ def test_selection_follows_the_cpu_and_MONONERD_ISA():
         assert m.simd_bytes == (64 if isa == "avx512" else 32)
 
 
+def test_every_built_module_imports_next_to_the_other():
+    """Each kernel module the build left in the package imports after the baseline one
+    (both bind the same C++ types: a type registered globally by the first made the
+    second's import fail, and the AVX-512 build was silently never used)."""
+    import importlib.machinery
+
+    import mononerd
+
+    pkg = Path(mononerd.__file__).parent
+    built = sorted({p.name.split(".")[0] for p in pkg.iterdir()
+                    if p.name.startswith("_C") and
+                    p.name.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))})
+    assert "_C" in built
+    code = ("import importlib, sys\n"
+            "import mononerd._C\n"
+            "for name in sys.argv[1:]:\n"
+            "    importlib.import_module('mononerd.' + name)\n")
+    run = subprocess.run([sys.executable, "-c", code, *built], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    if "_C_avx512" in built and _ext._C_BASE.cpu_has_avx512():
+        assert "avx512" in MODULES
+        if os.environ.get("MONONERD_ISA", "auto").strip().lower() in ("auto", ""):
+            assert _ext.backends()["cpp_isa"] == "avx512"
+
+
 @needs_two
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("sdf_mode", [True, False], ids=["sdf", "density"])
