@@ -91,7 +91,7 @@ void parallel_for_dynamic(int64_t n, int num_threads, const MakeState& make_stat
   {
     FlushDenormals ftz;
     try {
-      auto state = make_state();
+      auto&& state = make_state();  // a value, or a reference into a caller's pool
       for (;;) {
         if (failed.load(std::memory_order_relaxed)) break;
         const int64_t i = next.fetch_add(1, std::memory_order_relaxed);

@@ -37,13 +37,6 @@ void zero_planes(const View<T, 5>& v, int64_t b, int64_t lo, int64_t hi) {
   }
 }
 
-template <typename T>
-struct Grads {
-  View<const T, 5> g;               // upstream gradient, shaped like out (any strides)
-  std::optional<View<T, 5>> gfeat;  // like features (dense)
-  std::optional<View<T, 5>> gden;   // like density (dense)
-};
-
 // The ix interval of a grid row whose items can have a corner in planes [lo, hi):
 // the camera depth is affine along a row, so is the D index; a margin of a
 // voxel and a relative 1e-6 covers the rounding of the per-item arithmetic.
@@ -488,6 +481,11 @@ struct Backward {
 
 template <typename T>
 void backward_impl(const Args<T>& a, const Grads<T>& grads, int num_threads) {
+  if (separable_backward_applies(a, grads)) {
+    count_path(kBwdSeparable);
+    backward_separable(a, grads, num_threads);
+    return;
+  }
   const int64_t D = a.geo.D;
   const int64_t slabs = (D + kSlab - 1) / kSlab;
   const Backward<T> bw(a, grads);

@@ -365,6 +365,11 @@ int64_t collect_tile(const Args<T>& a, const FwdTiling& f, int64_t task, const V
 
 template <typename T>
 void forward_impl(const Args<T>& a, const View<T, 5>& out, int num_threads) {
+  if (separable_forward_applies(a, out)) {
+    count_path(kFwdSeparable);
+    forward_separable(a, out, num_threads);
+    return;
+  }
   const View<const T, 5>& F = a.feat;
   const CornerOffsets co(F.stride[2], F.stride[3], F.stride[4]);
   const int64_t C = a.C, osc = out.stride[1], osx = out.stride[4];

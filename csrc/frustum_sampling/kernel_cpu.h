@@ -377,6 +377,29 @@ inline int64_t item_offset(const V& v, int64_t b, int64_t iz, int64_t iy, int64_
   return b * v.stride[0] + iz * v.stride[2] + iy * v.stride[3] + ix * v.stride[4];
 }
 
+// The gradients the backward writes, and the upstream gradient it reads.
+template <typename T>
+struct Grads {
+  View<const T, 5> g;               // upstream gradient, shaped like out (any strides)
+  std::optional<View<T, 5>> gfeat;  // like features (dense)
+  std::optional<View<T, 5>> gden;   // like density (dense)
+};
+
+// ----------------------------------------------------------------------------- separable path
+
+// separable_cpu.cpp: grid items whose projection is separable (each frustum axis
+// depends on ix and at most one other grid axis) with channel-strided features,
+// rows of unit stride (the default NCDHW layout). Chosen per call, before the
+// other paths; the *_applies tests depend on the geometry and layouts only.
+template <typename T>
+bool separable_forward_applies(const Args<T>& a, const View<T, 5>& out);
+template <typename T>
+bool separable_backward_applies(const Args<T>& a, const Grads<T>& gr);
+template <typename T>
+void forward_separable(const Args<T>& a, const View<T, 5>& out, int num_threads);
+template <typename T>
+void backward_separable(const Args<T>& a, const Grads<T>& gr, int num_threads);
+
 // ----------------------------------------------------------------------------- boxes
 
 // A box of frustum cells of one batch item, [lo, hi] per axis (d, h, w), held
@@ -469,6 +492,7 @@ inline void maybe_fail(int64_t task) {
 // call or per tile: a relaxed atomic add each), so that a test can show that it
 // reaches every one (frustum_sampling_path_counts).
 enum Path : int {
+  kFwdSeparable,             // separable geometry, channel-strided features (separable_cpu.cpp)
   kFwdChannelsLastRows,      // channels-last features and output: staged rows, streamed out
   kFwdChannelsLastDirect,    // channels-last features, unit channel stride output
   kFwdChannelsLastToStrided, // channels-last features, channel-strided output (staged)
@@ -476,6 +500,10 @@ enum Path : int {
   kFwdSparseTile,            // channel-strided features, sparse tile: plane by plane
   kFwdOneChannel,            // C = 1: plane by plane
   kFwdEmptyTile,             // tile without a visible item
+  kBwdSeparable,             // separable geometry, channel-strided features and dF
+  kBwdSeparableGLines,       // ... G with unit x stride: lines along ix, transposed
+  kBwdSeparableGFill,        // ... G broadcast over (z, y, x): one value per channel
+  kBwdSeparableGStrided,     // ... G with other strides: element by element
   kBwdGatherRows,            // G with unit channel stride (or C = 1): one row per item
   kBwdGatherFill,            // G with channel stride 0: one value per item
   kBwdGatherTranspose,       // G channel-strided, unit x stride: 8 x 8 transposes
@@ -491,10 +519,11 @@ enum Path : int {
 };
 
 inline constexpr const char* kPathNames[] = {
-    "forward_channels_last_rows", "forward_channels_last_direct",
+    "forward_separable", "forward_channels_last_rows", "forward_channels_last_direct",
     "forward_channels_last_to_strided", "forward_box", "forward_sparse_tile", "forward_one_channel",
     "forward_empty_tile",
-    "backward_gather_rows", "backward_gather_fill", "backward_gather_transpose",
+    "backward_separable", "backward_separable_g_lines", "backward_separable_g_fill",
+    "backward_separable_g_strided", "backward_gather_rows", "backward_gather_fill", "backward_gather_transpose",
     "backward_gather_strided", "backward_vector_grad_dot", "backward_vector_grad",
     "backward_vector_dot", "backward_box",
     "backward_channel_grad_dot", "backward_channel_grad", "backward_channel_dot"};

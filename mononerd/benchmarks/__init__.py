@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import gc
+import os
 import platform
 import statistics
 import subprocess
@@ -123,8 +124,11 @@ def peak_in_subprocess(factory: str, *args: object, threads: Optional[int] = Non
             "call = getattr(importlib.import_module(mod), fn)(*args)\n"
             "call()\n"
             "print(peak_extra_bytes(call))\n")
+    # The ops' buffer cache (mononerd/ops/_buffers.py) would keep the warm-up call's
+    # output and gradients resident, hiding them from the high-water mark: off here.
+    env = dict(os.environ, MONONERD_BUFFER_CACHE="0")
     proc = subprocess.run([sys.executable, "-c", code, factory, json.dumps(list(args))],
-                          capture_output=True, text=True, check=False)
+                          capture_output=True, text=True, check=False, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"peak_in_subprocess({factory}) failed:\n{proc.stderr[-2000:]}")
     last = proc.stdout.strip().splitlines()[-1]

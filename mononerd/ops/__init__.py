@@ -5,6 +5,7 @@ kernel and a Triton GPU kernel behind one public function with a ``backend``
 argument ("auto", "torch", "cpp", "triton").
 """
 
+from mononerd.ops._buffers import release_buffers
 from mononerd.ops._ext import backends
 from mononerd.ops.boxes import iou_3d, iou_bev, nms_bev
 from mononerd.ops.frustum_sampling import VoxelGrid, frustum_to_voxel, sample_frustum
@@ -18,6 +19,7 @@ __all__ = [
     "iou_3d",
     "iou_bev",
     "nms_bev",
+    "release_buffers",
     "sample_frustum",
     "sdf_to_density",
     "volume_render",

@@ -81,7 +81,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mononerd.ops import _ext
+from mononerd.ops import _buffers, _ext
 from mononerd.ops._checks import check_dims, check_tensor
 
 _OP_V = "frustum_to_voxel"
@@ -302,10 +302,21 @@ def _out_shape(features: Tensor, points: Optional[Tensor], grid_shape: Sequence[
     return (B, C, *grid_shape)
 
 
-def _new_out(features: Tensor, points: Optional[Tensor], grid_shape: Sequence[int]) -> Tensor:
+def _new_out(features: Tensor, points: Optional[Tensor], grid_shape: Sequence[int],
+             cached: bool = False) -> Tensor:
+    """The output, uninitialised (cached: a large CPU one from ``_buffers``)."""
     fmt = torch.contiguous_format if points is not None else _memory_format(features)
-    return torch.empty(_out_shape(features, points, grid_shape), dtype=features.dtype,
-                       device=features.device, memory_format=fmt)
+    shape = _out_shape(features, points, grid_shape)
+    if cached and features.device.type == "cpu":
+        return _buffers.empty(shape, features.dtype, fmt)
+    return torch.empty(shape, dtype=features.dtype, device=features.device, memory_format=fmt)
+
+
+def _new_grad(x: Tensor, fmt: torch.memory_format, cached: bool) -> Tensor:
+    """A gradient shaped like x in memory format fmt, uninitialised (cached: see _new_out)."""
+    if cached and x.device.type == "cpu":
+        return _buffers.empty(x.shape, x.dtype, fmt)
+    return torch.empty_like(x, memory_format=fmt)
 
 
 def _sampling(ext, grid_shape, origin, step, image_size, depth_range):
@@ -321,7 +332,7 @@ def _fused_forward(features: Tensor, density: Optional[Tensor], mats: Tensor,
                    points: Optional[Tensor], grid_shape: list[int], origin: list[float],
                    step: list[float], image_size: list[float], depth_range: list[float],
                    backend: str) -> Tensor:
-    out = _new_out(features, points, grid_shape)
+    out = _new_out(features, points, grid_shape, cached=backend == "cpp")
     if out.numel() == 0:
         return out
     if backend == "triton":
@@ -351,9 +362,10 @@ def _fused_backward(g_out: Tensor, features: Tensor,
                     need_features: bool, need_density: bool,
                     backend: str) -> tuple[Tensor, Tensor]:
     need_density = need_density and density is not None
-    grad_f = (torch.empty_like(features, memory_format=_memory_format(features))
+    cached = backend == "cpp"
+    grad_f = (_new_grad(features, _memory_format(features), cached)
               if need_features else features.new_empty((0,)))
-    grad_d = (torch.empty_like(density, memory_format=torch.contiguous_format)
+    grad_d = (_new_grad(density, torch.contiguous_format, cached)
               if need_density else features.new_empty((0,)))
     if not (need_features or need_density):
         return grad_f, grad_d

@@ -980,6 +980,7 @@ def _path_case(name: str):
     if "coarse" in name:  # few voxels, far apart in the frustum: sparse backward tiles
         grid = VoxelGrid(x=(1.5, 9.5), y=(-4.0, 4.0), z=(-2.0, 1.5), voxel_size=2.0)
     gated = "ungated" not in name
+    cam = tilted_cam() if "tilted" in name else None
     shape = (2, f.shape[1], *grid.shape)
     if "g_strided" in name:
         g = torch.randn(*shape[:-1], 2 * shape[-1], generator=gen)[..., ::2]
@@ -993,7 +994,8 @@ def _path_case(name: str):
     def op(backend, dt):
         fl = f.detach().to(dt).requires_grad_("density_only" not in name)
         dl = d.detach().to(dt).requires_grad_(gated) if gated else None
-        out = frustum_to_voxel(fl, proj.to(dt), IMG, DEPTH, grid, density=dl, backend=backend)
+        out = frustum_to_voxel(fl, proj.to(dt), IMG, DEPTH, grid, density=dl, backend=backend,
+                               cam_from_grid=None if cam is None else cam.to(dt))
         wrt = [x for x in (fl, dl) if x is not None and x.requires_grad]
         return out, torch.autograd.grad(out, wrt, g.to(dt))
     return op
@@ -1001,14 +1003,22 @@ def _path_case(name: str):
 
 # case -> the paths (kernel_cpu.h, enum Path) it must run
 PATH_CASES = {
-    "ncdhw": ["forward_box", "backward_gather_transpose", "backward_vector_grad_dot",
-              "backward_box"],
-    "ncdhw_ungated_g_strided": ["forward_box", "backward_gather_strided",
-                                "backward_vector_grad", "backward_box"],
-    "ncdhw_density_only": ["backward_vector_dot", "backward_box"],
-    "ncdhw_behind": ["forward_empty_tile", "forward_box"],
-    "ncdhw_coarse": ["backward_channel_grad_dot"],
-    "ncdhw_coarse_density_only": ["backward_channel_dot"],
+    # the default camera (separable projection) with NCDHW features: separable_cpu.cpp
+    "ncdhw": ["forward_separable", "backward_separable", "backward_separable_g_lines"],
+    "ncdhw_ungated_g_sum": ["forward_separable", "backward_separable_g_fill"],
+    "ncdhw_g_strided": ["backward_separable_g_strided"],
+    "ncdhw_density_only": ["backward_separable"],
+    "ncdhw_behind": ["forward_separable", "backward_separable"],
+    "ncdhw_one_channel": ["forward_separable", "backward_separable"],
+    # a tilted camera (not separable) with NCDHW features: the box and sparse paths
+    "ncdhw_tilted": ["forward_box", "backward_gather_transpose", "backward_vector_grad_dot",
+                     "backward_box"],
+    "ncdhw_tilted_ungated_g_strided": ["forward_box", "backward_gather_strided",
+                                       "backward_vector_grad", "backward_box"],
+    "ncdhw_tilted_density_only": ["backward_vector_dot", "backward_box"],
+    "ncdhw_tilted_behind": ["forward_empty_tile", "forward_box"],
+    "ncdhw_tilted_coarse": ["backward_channel_grad_dot"],
+    "ncdhw_tilted_coarse_density_only": ["backward_channel_dot"],
     "cl": ["forward_channels_last_rows", "backward_gather_rows", "backward_vector_grad_dot"],
     "cl_ungated_g_sum": ["forward_channels_last_rows", "backward_gather_fill",
                          "backward_vector_grad"],
@@ -1017,6 +1027,17 @@ PATH_CASES = {
     "ncdhw_points": ["forward_sparse_tile", "backward_gather_transpose", "backward_channel_grad"],
     "ncdhw_points_one_channel": ["forward_one_channel"],
 }
+
+
+def tilted_cam(angle: float = 0.1) -> torch.Tensor:
+    """The pseudo-LiDAR camera turned about the grid's z axis: the camera depth then
+    depends on y as well as x (a projection the separable path does not take)."""
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+                       dtype=torch.float64)
+    cam = torch.tensor([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]],
+                       dtype=torch.float64)
+    return cam @ rot
 
 
 @needs_cpp
