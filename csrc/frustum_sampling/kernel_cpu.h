@@ -90,20 +90,27 @@ struct Index {
   bool ok;
 };
 
+// The normalised coordinates of the formula above, one per axis (rh = 1 / h2).
+inline double norm_x(double h0, double rh, const Geometry& g) { return (h0 * rh) * g.sx - 1.0; }
+inline double norm_y(double h1, double rh, const Geometry& g) { return (h1 * rh) * g.sy - 1.0; }
+inline double norm_z(double zc, const Geometry& g) { return (zc - g.z_first) * g.sz - 1.0; }
+
+// The index along an axis of `size` cells of normalised coordinate gc (0 where
+// !ok), clamped to [-2, size + 1].
+inline double unnormalise(double gc, bool ok, int64_t size) {
+  double f = ((gc + 1.0) * 0.5) * static_cast<double>(size - 1);
+  const double hi = static_cast<double>(size) + 1.0;
+  f = ok ? f : 0.0;
+  f = f < -2.0 ? -2.0 : f;
+  return f > hi ? hi : f;
+}
+
 inline Index frustum_index(double h0, double h1, double h2, double zc, const Geometry& g) {
   const double rh = 1.0 / h2;
-  const double gx = (h0 * rh) * g.sx - 1.0, gy = (h1 * rh) * g.sy - 1.0;
-  const double gz = (zc - g.z_first) * g.sz - 1.0;
+  const double gx = norm_x(h0, rh, g), gy = norm_y(h1, rh, g), gz = norm_z(zc, g);
   // x - x == 0 is false exactly for inf and NaN; !(zc > 0): behind the camera or NaN.
   const bool ok = (zc > 0.0) & (gx - gx == 0.0) & (gy - gy == 0.0) & (gz - gz == 0.0);
-  auto unnorm = [ok](double gc, int64_t size) {
-    double f = ((gc + 1.0) * 0.5) * static_cast<double>(size - 1);
-    const double hi = static_cast<double>(size) + 1.0;
-    f = ok ? f : 0.0;
-    f = f < -2.0 ? -2.0 : f;
-    return f > hi ? hi : f;
-  };
-  return Index{unnorm(gz, g.D), unnorm(gy, g.H), unnorm(gx, g.W), ok};
+  return Index{unnormalise(gz, ok, g.D), unnormalise(gy, ok, g.H), unnormalise(gx, ok, g.W), ok};
 }
 
 // Bits of the corners whose index along one axis (i0 + a, a = 0, 1) is in [lo, hi):

@@ -16,19 +16,24 @@
 // and the backward runs the same steps transposed, in reverse:
 //   Y[w][iz] += ww_c(iy) g[iy][iz] at w = w0(iy) + c   (vector over iz: no two lanes collide)
 //   dF[d0 + a, h0(iz) + b, w] += (wd_a wh_b(iz)) Y[w][iz]   (Y transposed: rows of dF)
-// Corners outside the frustum read and receive zero (cells -2, -1, W, W + 1 of
-// the padded rows; rows and planes outside are skipped). No step transposes
-// channels, and the per-item work of the other paths (8 weights, 8 bases)
-// becomes per-axis tables.
+// Corners outside the frustum read and receive zero (cells -2, -1, W, W + 1,
+// W + 2 of the padded rows; rows and planes outside are skipped). No step
+// transposes channels, and the per-item work of the other paths (8 weights, 8
+// bases) becomes per-axis tables. The gate multiplies s (forward) and g
+// (backward), and the density gradient is the same scatter for one channel with
+// g = (sum_c G_c s_c) sech^2 (s re-gathered from F, as in the other paths).
 //
 // Work split. A task is a block of kBlockX consecutive grid columns of one batch
-// item, with every channel (its G and output rows are whole 64-byte lines
-// along ix). Forward: each output element is written once. Backward: blocks whose
-// planes overlap write the same gradient elements, so the blocks run in phases
-// (block j in phase j mod K, K the smallest count that keeps the blocks of a
-// phase on disjoint planes; one parallel loop per phase); the first block to
-// reach a plane zeroes it. Every gradient element is summed in the order
-// (phase, block, ix, iy, iz), whatever the thread count.
+// item, with every channel: its G and output rows are whole 64-byte lines along
+// ix (G transposed to [column][iy][iz] per block; the output staged per iy and
+// streamed out). Forward: each output element is written once. Backward: blocks
+// whose planes overlap write the same gradient elements, so the blocks run in
+// phases (block j in phase j mod K, K the smallest count that keeps the blocks of
+// a phase on disjoint planes; one parallel loop per phase). A block accumulates
+// one channel's gradient over its planes in a per-thread buffer and then writes
+// it out: streamed into the planes it is the first to reach (in the phase order),
+// added into planes a block of an earlier phase wrote. Every gradient element is
+// summed in the order (phase, block, column, iy, iz), whatever the thread count.
 #include <omp.h>
 #include <pybind11/numpy.h>
 
@@ -51,12 +56,17 @@ namespace frustum_sampling {
 
 namespace {
 
-constexpr int64_t kBlockX = 32;  // grid columns per task: one 64-byte line of float
+constexpr int64_t kBlockX = 32;  // grid columns per task: two 64-byte lines of float
 constexpr int64_t kAhead = 4;    // rows of G prefetched ahead
 // Padded rows hold the cells -2 .. W + 2: frustum_index clamps an index to
 // [-2, W + 1], and an item reads its cell and the next one.
 constexpr int64_t kPad = 2;  // cells before cell 0
 inline int64_t padded(int64_t W) { return W + 2 * kPad + 1; }
+// The iz axis is the vector axis of the column loops: held in lanes(NZ) >= NZ slots
+// (a multiple of 8: whole 8 x 8 blocks in the transposes). The extra lanes carry
+// values that never reach a result (rows of R past NZ are zeroed before use; the
+// outputs and the rows of the gradients use iz < NZ only).
+inline int64_t lanes(int64_t NZ) { return (NZ + 7) / 8 * 8; }
 
 // Where Q[b] must be zero for every batch item (row-major 4 x 4: rows h0, h1, h2, zc;
 // columns x, y, z, 1).
@@ -80,13 +90,19 @@ struct Axis {
 };
 
 inline Axis axis_of(double g, bool ok, int64_t size) {
-  double f = ((g + 1.0) * 0.5) * static_cast<double>(size - 1);
-  const double hi = static_cast<double>(size) + 1.0;
-  f = ok ? f : 0.0;
-  f = f < -2.0 ? -2.0 : f;
-  f = f > hi ? hi : f;
+  const double f = unnormalise(g, ok, size);
   const double f0 = std::floor(f);
   return Axis{static_cast<int64_t>(f0), f - f0, ok};
+}
+
+// The plane axis of column ix of batch item b.
+template <typename T>
+inline Axis depth_axis(const Args<T>& a, int64_t b, int64_t ix) {
+  double c[4], e[4];
+  a.row_lin(b, 0, 0, c, e);
+  const double zc = c[3] + static_cast<double>(ix) * e[3];
+  const double gz = norm_z(zc, a.geo);
+  return axis_of(gz, (zc > 0.0) & (gz - gz == 0.0), a.geo.D);
 }
 
 // The per-axis tables of one block of columns ix0 .. ix0 + nbx - 1 of batch item b.
@@ -110,17 +126,14 @@ struct BlockGeometry {
     a.row_lin(b, 0, 0, c, e);  // h2 and zc: ix only
     double rh[kBlockX];
     for (int64_t j = 0; j < nbx; ++j) {
-      const double t = static_cast<double>(ix0 + j);
-      const double zc = c[3] + t * e[3];
-      rh[j] = 1.0 / (c[2] + t * e[2]);
-      const double gz = (zc - g.z_first) * g.sz - 1.0;
-      d[static_cast<size_t>(j)] = axis_of(gz, (zc > 0.0) & (gz - gz == 0.0), g.D);
+      rh[j] = 1.0 / (c[2] + static_cast<double>(ix0 + j) * e[2]);
+      d[static_cast<size_t>(j)] = depth_axis(a, b, ix0 + j);
     }
     for (int64_t iz = 0; iz < a.NZ; ++iz) {
       a.row_lin(b, iz, 0, c, e);  // h1: (iz, ix)
       for (int64_t j = 0; j < nbx; ++j) {
         const double t = static_cast<double>(ix0 + j);
-        const double gy = ((c[1] + t * e[1]) * rh[j]) * g.sy - 1.0;
+        const double gy = norm_y(c[1] + t * e[1], rh[j], g);
         h[static_cast<size_t>(j * a.NZ + iz)] = axis_of(gy, gy - gy == 0.0, g.H);
       }
     }
@@ -129,7 +142,7 @@ struct BlockGeometry {
       a.row_lin(b, 0, iy, c, e);  // h0: (iy, ix)
       for (int64_t j = 0; j < nbx; ++j) {
         const double t = static_cast<double>(ix0 + j);
-        const double gx = ((c[0] + t * e[0]) * rh[j]) * g.sx - 1.0;
+        const double gx = norm_x(c[0] + t * e[0], rh[j], g);
         const Axis ax = axis_of(gx, gx - gx == 0.0, g.W);
         const size_t u = static_cast<size_t>(j * a.NY + iy);
         if (!ax.ok) {
@@ -189,32 +202,33 @@ inline RowBlend<T> row_blend(int64_t sd, int64_t sh, const Geometry& g, const Ax
 template <typename T>
 struct Work {
   BlockGeometry<T> geo;
-  std::vector<T> R;      // [NZ][W + 2 kPad]: blended rows (forward) / Y transposed (backward)
-  std::vector<T> RT;     // [W + 2 kPad][NZ]: R transposed (forward) / Y (backward)
-  std::vector<T> S;      // [NY][NZ]: one column's samples
+  // L = lanes(NZ), Wp = padded(W)
+  std::vector<T> R;      // [L][Wp]: blended rows (sample) / Y transposed (scatter)
+  std::vector<T> RT;     // [Wp][L]: R transposed (sample) / Y (scatter)
+  std::vector<T> S;      // [NY][L]: one column's samples
   std::vector<T> zeros;  // [W]
-  std::vector<T> blk;    // [kBlockX][NY][NZ]: the block's output (forward) / G (backward)
-  std::vector<T> gate, dgate, dot;  // [kBlockX][NY][NZ]
-  std::vector<T> stage;  // [NZ][kBlockX]: one iy of the block's output, transposed
+  std::vector<T> blk;    // [kBlockX][NY][L]: the block's output (forward) / G (backward)
+  std::vector<T> gate, dgate, dot;  // [kBlockX][NY][L]
+  std::vector<T> stage;  // [L][kBlockX]: one iy of the block's output, transposed
   std::vector<T> fplanes, dplanes;  // backward: one channel's planes of the block, dF and dden
   Work(const Args<T>& a, bool backward)
       : geo(a.NZ, a.NY),
-        R(static_cast<size_t>(a.NZ * (padded(a.geo.W)))),
-        RT(static_cast<size_t>((padded(a.geo.W)) * a.NZ)),
-        S(static_cast<size_t>(a.NY * a.NZ)),
+        R(static_cast<size_t>(lanes(a.NZ) * padded(a.geo.W))),
+        RT(static_cast<size_t>(padded(a.geo.W) * lanes(a.NZ))),
+        S(static_cast<size_t>(a.NY * lanes(a.NZ))),
         zeros(static_cast<size_t>(a.geo.W)),
-        blk(static_cast<size_t>(kBlockX * a.NY * a.NZ)),
-        gate(static_cast<size_t>(kBlockX * a.NY * a.NZ)),
-        dgate(backward ? static_cast<size_t>(kBlockX * a.NY * a.NZ) : 0),
-        dot(backward ? static_cast<size_t>(kBlockX * a.NY * a.NZ) : 0),
-        stage(static_cast<size_t>(a.NZ * kBlockX)) {}
+        blk(static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ))),
+        gate(static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ))),
+        dgate(backward ? static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ)) : 0),
+        dot(backward ? static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ)) : 0),
+        stage(static_cast<size_t>(lanes(a.NZ) * kBlockX)) {}
 };
 
-// Zero the pad cells (outside the volume) of a padded [Wp][NZ] array.
+// Zero the pad cells (outside the volume) of a padded [Wp][L] array.
 template <typename T>
-inline void zero_pads(T* p, int64_t Wp, int64_t NZ) {
-  std::fill(p, p + kPad * NZ, T(0));
-  std::fill(p + (Wp - kPad - 1) * NZ, p + Wp * NZ, T(0));
+inline void zero_pads(T* p, int64_t Wp, int64_t L) {
+  std::fill(p, p + kPad * L, T(0));
+  std::fill(p + (Wp - kPad - 1) * L, p + Wp * L, T(0));
 }
 
 // s[iy][iz] of channel c of X (F or the density) at column j of the block (the
@@ -223,10 +237,10 @@ template <typename T>
 void sample_column(const Args<T>& a, const View<const T, 5>& X, int64_t b, int64_t c,
                    int64_t j, Work<T>& wk) {
   const BlockGeometry<T>& bg = wk.geo;
-  const int64_t NZ = a.NZ, NY = a.NY, Wp = padded(a.geo.W);
+  const int64_t NZ = a.NZ, NY = a.NY, Wp = padded(a.geo.W), L = lanes(NZ);
   T* S = wk.S.data();
   if (!bg.live(j)) {
-    std::fill(S, S + NY * NZ, T(0));
+    std::fill(S, S + NY * L, T(0));
     return;
   }
   const int64_t wlo = bg.wlo[static_cast<size_t>(j)], whi = bg.whi[static_cast<size_t>(j)];
@@ -249,16 +263,18 @@ void sample_column(const Args<T>& a, const View<const T, 5>& X, int64_t b, int64
   }
   // RT[w][iz] for the cells wlo .. whi; the pad cells are zero; no item reads the others
   T* RT = wk.RT.data();
-  transpose(wk.R.data() + kPad + wlo, Wp, RT + (kPad + wlo) * NZ, NZ, NZ, nw);
-  zero_pads(RT, Wp, NZ);
+  for (int64_t iz = NZ; iz < L; ++iz)
+    std::fill(wk.R.data() + iz * Wp + kPad + wlo, wk.R.data() + iz * Wp + kPad + whi + 1, T(0));
+  transpose(wk.R.data() + kPad + wlo, Wp, RT + (kPad + wlo) * L, L, L, nw);
+  zero_pads(RT, Wp, L);
   const int32_t* w0 = bg.w0.data() + j * NY;
   const T* ww = bg.ww.data() + 2 * j * NY;
   for (int64_t iy = 0; iy < NY; ++iy) {
-    const T* p = RT + static_cast<int64_t>(w0[iy]) * NZ;
+    const T* p = RT + static_cast<int64_t>(w0[iy]) * L;
     const T u0 = ww[2 * iy], u1 = ww[2 * iy + 1];
-    T* s = S + iy * NZ;
+    T* s = S + iy * L;
 #pragma omp simd
-    for (int64_t iz = 0; iz < NZ; ++iz) s[iz] = u0 * p[iz] + u1 * p[iz + NZ];
+    for (int64_t iz = 0; iz < L; ++iz) s[iz] = u0 * p[iz] + u1 * p[iz + L];
   }
 }
 
@@ -270,28 +286,28 @@ void scatter_column(const Args<T>& a, T* planes, int64_t plane0, int64_t j, cons
                     Work<T>& wk) {
   const BlockGeometry<T>& bg = wk.geo;
   if (!bg.live(j)) return;
-  const int64_t NZ = a.NZ, NY = a.NY, Wp = padded(a.geo.W);
+  const int64_t NZ = a.NZ, NY = a.NY, Wp = padded(a.geo.W), L = lanes(NZ);
   const int64_t wlo = bg.wlo[static_cast<size_t>(j)], whi = bg.whi[static_cast<size_t>(j)];
   const int64_t nw = whi - wlo + 1;
   T* Y = wk.RT.data();
   // items add into their two cells: in wlo .. whi, or pad cells outside the volume
-  std::fill(Y + (kPad + wlo) * NZ, Y + (kPad + whi + 1) * NZ, T(0));
-  zero_pads(Y, Wp, NZ);
+  std::fill(Y + (kPad + wlo) * L, Y + (kPad + whi + 1) * L, T(0));
+  zero_pads(Y, Wp, L);
   const int32_t* w0 = bg.w0.data() + j * NY;
   const T* ww = bg.ww.data() + 2 * j * NY;
   for (int64_t iy = 0; iy < NY; ++iy) {
-    T* p = Y + static_cast<int64_t>(w0[iy]) * NZ;
+    T* p = Y + static_cast<int64_t>(w0[iy]) * L;
     const T u0 = ww[2 * iy], u1 = ww[2 * iy + 1];
-    const T* gi = g + iy * NZ;
+    const T* gi = g + iy * L;
 #pragma omp simd
-    for (int64_t iz = 0; iz < NZ; ++iz) {
+    for (int64_t iz = 0; iz < L; ++iz) {
       p[iz] += u0 * gi[iz];
-      p[iz + NZ] += u1 * gi[iz];
+      p[iz + L] += u1 * gi[iz];
     }
   }
   // YT[iz][w] for the cells wlo .. whi inside the volume, then the rows of dX
   T* YT = wk.R.data();
-  transpose(Y + (kPad + wlo) * NZ, NZ, YT, nw, nw, NZ);
+  transpose(Y + (kPad + wlo) * L, L, YT, nw, nw, L);
   const Axis& d = bg.d[static_cast<size_t>(j)];
   T* base = planes;
   const int64_t sh = a.geo.W, sd = a.geo.H * a.geo.W;
@@ -313,7 +329,7 @@ void scatter_column(const Args<T>& a, T* planes, int64_t plane0, int64_t j, cons
 // The gate of every item of the block: blk-shaped [j][iy][iz] tanh (and sech^2).
 template <typename T>
 void block_gate(const Args<T>& a, int64_t b, Work<T>& wk, bool with_sech2) {
-  const int64_t n = a.NY * a.NZ, nbx = wk.geo.nbx;
+  const int64_t n = a.NY * lanes(a.NZ), nbx = wk.geo.nbx;
   if (!a.den) {
     std::fill(wk.gate.begin(), wk.gate.begin() + nbx * n, T(1));
     if (with_sech2) std::fill(wk.dgate.begin(), wk.dgate.begin() + nbx * n, T(0));
@@ -368,7 +384,7 @@ bool separable_backward_applies(const Args<T>& a, const Grads<T>& gr) {
 
 template <typename T>
 void forward_separable(const Args<T>& a, const View<T, 5>& out, int num_threads) {
-  const int64_t nb = num_blocks(a.NX), n = a.NY * a.NZ;
+  const int64_t nb = num_blocks(a.NX), L = lanes(a.NZ), n = a.NY * L;
   WorkPool<T> pool(a, false, num_threads);
   parallel_for_dynamic(
       a.B * nb, num_threads, [&]() -> Work<T>& { return pool.get(); },
@@ -386,11 +402,11 @@ void forward_separable(const Args<T>& a, const View<T, 5>& out, int num_threads)
 #pragma omp simd
             for (int64_t i = 0; i < n; ++i) o[i] = wk.S[static_cast<size_t>(i)] * g[i];
           }
-          // out[b, c, iz, iy, ix0 + j] = blk[j][iy][iz]: per iy, [nbx][NZ] -> [NZ][nbx]
+          // out[b, c, iz, iy, ix0 + j] = blk[j][iy][iz]: per iy, [nbx][L] -> [L][nbx]
           // (staged, then one line per (iz, iy), written without reading it first)
           T* st = wk.stage.data();
           for (int64_t iy = 0; iy < a.NY; ++iy) {
-            transpose(wk.blk.data() + iy * a.NZ, n, st, kBlockX, nbx, a.NZ);
+            transpose(wk.blk.data() + iy * L, n, st, kBlockX, nbx, L);
             for (int64_t iz = 0; iz < a.NZ; ++iz)
               stream_copy(st + iz * kBlockX, out.ptr(b, c, iz, iy, ix0), nbx);
           }
@@ -401,20 +417,15 @@ void forward_separable(const Args<T>& a, const View<T, 5>& out, int num_threads)
 
 template <typename T>
 void backward_separable(const Args<T>& a, const Grads<T>& gr, int num_threads) {
-  const int64_t nb = num_blocks(a.NX), n = a.NY * a.NZ, D = a.geo.D;
+  const int64_t nb = num_blocks(a.NX), L = lanes(a.NZ), n = a.NY * L, D = a.geo.D;
   const bool need_f = gr.gfeat.has_value(), need_d = gr.gden.has_value();
   // The planes each block writes ([lo, hi], empty: lo > hi), the phase count K, and
   // the block that zeroes each plane (the first to write it; -1: no block writes it).
   std::vector<int64_t> plo(static_cast<size_t>(a.B * nb), D), phi(static_cast<size_t>(a.B * nb), -1);
   {
-    double c[4], e[4];
     for (int64_t b = 0; b < a.B; ++b) {
-      a.row_lin(b, 0, 0, c, e);
       for (int64_t ix = 0; ix < a.NX; ++ix) {
-        const double t = static_cast<double>(ix);
-        const double zc = c[3] + t * e[3];
-        const double gz = (zc - a.geo.z_first) * a.geo.sz - 1.0;
-        const Axis d = axis_of(gz, (zc > 0.0) & (gz - gz == 0.0), D);
+        const Axis d = depth_axis(a, b, ix);
         if (!d.ok) continue;
         const int64_t lo = std::max<int64_t>(d.i0, 0), hi = std::min<int64_t>(d.i0 + 1, D - 1);
         if (lo > hi) continue;
@@ -509,14 +520,14 @@ void backward_separable(const Args<T>& a, const Grads<T>& gr, int num_threads) {
           if (iy + kAhead < a.NY)
             for (int64_t iz = 0; iz < a.NZ; ++iz)
               prefetch_run(g0 + iz * G.stride[2] + (iy + kAhead) * G.stride[3], nbx);
-          transpose(g0 + iy * G.stride[3], G.stride[2], gb + iy * a.NZ, n, a.NZ, nbx);
+          transpose(g0 + iy * G.stride[3], G.stride[2], gb + iy * L, n, a.NZ, nbx);
         }
       } else if (g_fill) {
         std::fill(gb, gb + nbx * n, G(b, c, 0, 0, 0));
       } else {
         for (int64_t j = 0; j < nbx; ++j)
           for (int64_t iy = 0; iy < a.NY; ++iy)
-            for (int64_t iz = 0; iz < a.NZ; ++iz) gb[(j * a.NY + iy) * a.NZ + iz] = G(b, c, iz, iy, ix0 + j);
+            for (int64_t iz = 0; iz < a.NZ; ++iz) gb[(j * a.NY + iy) * L + iz] = G(b, c, iz, iy, ix0 + j);
       }
       for (int64_t j = 0; j < nbx; ++j) {
         if (!wk.geo.live(j)) continue;

@@ -977,6 +977,10 @@ def _path_case(name: str):
     if "behind" in name:  # the first tiles along x lie behind the camera
         grid = VoxelGrid(x=(-12.0, 8.0), y=(-4.0, 4.0), z=(-2.0, 1.5),
                          voxel_size=(0.5, 0.4, 0.5))
+    if "wide" in name:  # 80 grid columns: several blocks of the separable backward
+        grid = VoxelGrid(x=(1.5, 9.5), y=(-4.0, 4.0), z=(-2.0, 1.5), voxel_size=(0.1, 0.4, 0.5))
+    if "shallow" in name:  # the grid covers depths 5-7 of 2-8: the other planes get 0
+        grid = VoxelGrid(x=(5.0, 7.0), y=(-2.0, 2.0), z=(-1.0, 1.0), voxel_size=(0.5, 0.4, 0.5))
     if "coarse" in name:  # few voxels, far apart in the frustum: sparse backward tiles
         grid = VoxelGrid(x=(1.5, 9.5), y=(-4.0, 4.0), z=(-2.0, 1.5), voxel_size=2.0)
     gated = "ungated" not in name
@@ -1010,6 +1014,8 @@ PATH_CASES = {
     "ncdhw_density_only": ["backward_separable"],
     "ncdhw_behind": ["forward_separable", "backward_separable"],
     "ncdhw_one_channel": ["forward_separable", "backward_separable"],
+    "ncdhw_wide": ["forward_separable", "backward_separable"],  # 3 blocks, 2 phases
+    "ncdhw_shallow": ["forward_separable", "backward_separable"],  # planes no block writes
     # a tilted camera (not separable) with NCDHW features: the box and sparse paths
     "ncdhw_tilted": ["forward_box", "backward_gather_transpose", "backward_vector_grad_dot",
                      "backward_box"],
