@@ -377,8 +377,9 @@ bool separable_backward_applies(const Args<T>& a, const Grads<T>& gr) {
   if (a.pts || a.feat.stride[4] != 1) return false;
   if (a.C > 1 && a.feat.stride[1] == 1) return false;
   if (a.den && a.den->stride[4] != 1) return false;
-  if (gr.gfeat && !(a.C == 1 || !dense_cl(*gr.gfeat)) ) return false;
-  if (gr.gfeat && gr.gfeat->stride[4] != 1) return false;
+  // dF is dense (checked by the caller): NCDHW here, planes written whole
+  if (gr.gfeat && ((a.C > 1 && gr.gfeat->stride[1] == 1) || gr.gfeat->stride[4] != 1))
+    return false;
   return separable_q(a.q, a.B);
 }
 

@@ -10,7 +10,9 @@ forward+backward for a random dense upstream gradient, and forward+backward of t
 loss ``out.sum()`` (a broadcast, stride-0 upstream gradient, as a loss that sums the
 voxels gives), and forward+backward interleaved: each timed call follows a call of
 another column, as in a model, where other big tensors are allocated and freed between
-two calls of the op (fresh pages for its output and gradients). ``floor %`` is
+two calls of the op, and forward+backward with the ops' buffer cache off
+(``MONONERD_BUFFER_CACHE=0``: fresh pages for the output and gradients in every
+call; mononerd/ops/_buffers.py). ``floor %`` is
 the time the bytes this op must move once (output + inputs, and the same again for the
 gradients) take at the copy bandwidth measured just before, as a share of cpp's time.
 
@@ -20,6 +22,7 @@ view (LiDAR-like), forward and forward+backward.
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from typing import Callable, Optional, Union
@@ -158,6 +161,33 @@ def interleaved_row(grads: dict, gouts: dict, case: str, repeat: int, floor_ms: 
                "each call after a call of another column (the reference between cpp calls)")
 
 
+def uncached_row(grads: dict, gouts: dict, case: str, repeat: int, times_ref: float,
+                 floor_ms: float) -> Row:
+    """forward+backward with the ops' buffer cache off (MONONERD_BUFFER_CACHE=0): every
+    call writes its output and gradients into fresh pages. The reference column is the
+    forward+backward row's (it never uses the cache)."""
+    vals: dict[str, Optional[float]] = {"reference": times_ref}
+    saved = os.environ.get("MONONERD_BUFFER_CACHE")
+    os.environ["MONONERD_BUFFER_CACHE"] = "0"
+    try:
+        for k, (backend, _) in VOXEL_COLUMNS.items():
+            if backend == "torch":
+                continue
+            vals[k] = timeit(lambda k=k, backend=backend: run_voxel(grads[k], backend, gouts[k]),
+                             repeat=repeat) * 1e3
+    finally:
+        if saved is None:
+            del os.environ["MONONERD_BUFFER_CACHE"]
+        else:
+            os.environ["MONONERD_BUFFER_CACHE"] = saved
+    for k in ("cpp", "cpp channels-last"):
+        vals[f"reference/{k}"] = times_ref / vals[k]
+        vals[f"floor % ({k})"] = 100 * floor_ms / vals[k]
+    return Row("frustum_to_voxel", case, "forward+backward, no buffer cache", vals, "ms",
+               "MONONERD_BUFFER_CACHE=0: fresh output and gradient pages in every call; "
+               "reference: the forward+backward row's")
+
+
 def rows(quick: bool = False) -> list[Row]:
     size = QUICK if quick else KITTI
     repeat = 2 if quick else 5
@@ -197,8 +227,10 @@ def rows(quick: bool = False) -> list[Row]:
         if bw == "sum":
             note += "; upstream gradient broadcast (stride 0), not read as a dense array"
         out.append(Row("frustum_to_voxel", case, metric, vals, "ms", note))
-    out.append(interleaved_row(grads, gouts, case, ref_repeat, floor_ms=2 * nbytes /
-                               (copy_gbs * 1e9) * 1e3))
+    fb_floor_ms = 2 * nbytes / (copy_gbs * 1e9) * 1e3
+    out.append(interleaved_row(grads, gouts, case, ref_repeat, floor_ms=fb_floor_ms))
+    out.append(uncached_row(grads, gouts, case, repeat, times_ref=out[1].values["reference"],
+                            floor_ms=fb_floor_ms))
     out_mb = 4 * B * C * nz * ny * nx / 2**20
     grad_mb = 4 * B * (C + 1) * size["D"] * size["H"] * size["W"] / 2**20
     for metric, bw, note in (

@@ -36,20 +36,25 @@ the authors' way, a grid tensor and ``F.grid_sample``), ``"cpp"`` (fused CPU ker
 project each point on the fly (no grid tensor), sample features and density in
 one pass and compute the coordinates in float64 (the samples in the input dtype).
 
-Layouts: inputs may have any strides. The fastest is channels-last-3d
-(``features.to(memory_format=torch.channels_last_3d)``): every trilinear corner is
-then C contiguous values, so the gather, the gated store and the backward scatter
-are vector loops over C in place. NCDHW arrays go through small channels-last
-copies of each tile's box of frustum cells (transposed in and, for the feature
-gradient, added out), which costs extra passes: see the README table for the
-measured ratios of both layouts at the KITTI size.
-``frustum_to_voxel`` returns its output in the memory format of ``features``
+Layouts and CPU paths: inputs may have any strides. With the default camera
+(``cam_from_grid=None``, or any map under which the camera depth depends on the grid's x
+alone, the image row on (z, x) and the image column on (y, x)) and NCDHW features, the
+trilinear weights factor per axis and the cpp kernels sample each grid column as a blend
+of rows of the frustum planes followed by a 1-D interpolation
+(``csrc/frustum_sampling/separable_cpu.cpp``): no channel transposes. Channels-last-3d
+features (``features.to(memory_format=torch.channels_last_3d)``) make every trilinear
+corner C contiguous values, so the gather, the gated store and the backward scatter are
+vector loops over C in place. NCDHW features under any other camera go through small
+channels-last copies of each tile's box of frustum cells (transposed in and, for the
+feature gradient, added out). See the README table for the measured ratios at the KITTI
+size. ``frustum_to_voxel`` returns its output in the memory format of ``features``
 (channels-last-3d in, channels-last-3d out; ``sample_frustum`` returns a contiguous
 [B, C, N]), and the input gradients come back in the memory format of the inputs.
 Memory, for either layout: the forward allocates its output and the backward the
-input gradients, plus small per-thread buffers for one tile of items (their size grows
-with C and the tile, not with the frustum or the grid); no temporary of the size of the
-output or of the frustum.
+input gradients (large CPU ones from the buffer cache of ``mononerd/ops/_buffers.py``),
+plus per-thread buffers for one tile of items or one block of grid columns (their size
+grows with C, the tile and the grid's y-z cross-section, not with the frustum's depth or
+the grid's x); no temporary of the size of the output or of the frustum.
 
 Precision: the fused kernels compute the projection and the sampling coordinates
 in float64 and the weighted sums in the input dtype. In float32 they are therefore
