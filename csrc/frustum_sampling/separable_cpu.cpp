@@ -208,9 +208,10 @@ struct Work {
   std::vector<T> S;      // [NY][L]: one column's samples
   std::vector<T> zeros;  // [W]
   std::vector<T> blk;    // [kBlockX][NY][L]: the block's output (forward) / G (backward)
-  std::vector<T> gate, dgate, dot;  // [kBlockX][NY][L]
+  std::vector<T> gate, dot;  // [kBlockX][NY][L]: tanh of the density sample; sum_c G_c s_c
   std::vector<T> stage;  // [L][kBlockX]: one iy of the block's output, transposed
-  std::vector<T> fplanes, dplanes;  // backward: one channel's planes of the block, dF and dden
+  std::vector<T> planes;  // backward: one channel's planes of the block (dF, then dden)
+  std::vector<T> s2;      // backward: [NY][L] sech^2 of one column's density samples
   Work(const Args<T>& a, bool backward)
       : geo(a.NZ, a.NY),
         R(static_cast<size_t>(lanes(a.NZ) * padded(a.geo.W))),
@@ -219,9 +220,9 @@ struct Work {
         zeros(static_cast<size_t>(a.geo.W)),
         blk(static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ))),
         gate(static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ))),
-        dgate(backward ? static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ)) : 0),
         dot(backward ? static_cast<size_t>(kBlockX * a.NY * lanes(a.NZ)) : 0),
-        stage(static_cast<size_t>(lanes(a.NZ) * kBlockX)) {}
+        stage(static_cast<size_t>(lanes(a.NZ) * kBlockX)),
+        s2(backward ? static_cast<size_t>(a.NY * lanes(a.NZ)) : 0) {}
 };
 
 // Zero the pad cells (outside the volume) of a padded [Wp][L] array.
@@ -247,7 +248,7 @@ void sample_column(const Args<T>& a, const View<const T, 5>& X, int64_t b, int64
   const int64_t nw = whi - wlo + 1;
   const Axis& d = bg.d[static_cast<size_t>(j)];
   const T* base = X.ptr(b, c, 0, 0, 0);
-  // R: rows of the padded cells wlo .. whi (the others stay zero: set below)
+  // R[iz]: the cells wlo .. whi (no item reads the other cells inside the volume)
   for (int64_t iz = 0; iz < NZ; ++iz) {
     const RowBlend<T> r = row_blend<T>(X.stride[2], X.stride[3], a.geo, d,
                                        bg.h[static_cast<size_t>(j * NZ + iz)]);
@@ -326,23 +327,20 @@ void scatter_column(const Args<T>& a, T* planes, int64_t plane0, int64_t j, cons
   }
 }
 
-// The gate of every item of the block: blk-shaped [j][iy][iz] tanh (and sech^2).
+// The gate of every item of the block: blk-shaped [j][iy][iz] tanh of the density
+// sample (1 without density).
 template <typename T>
-void block_gate(const Args<T>& a, int64_t b, Work<T>& wk, bool with_sech2) {
+void block_gate(const Args<T>& a, int64_t b, Work<T>& wk) {
   const int64_t n = a.NY * lanes(a.NZ), nbx = wk.geo.nbx;
   if (!a.den) {
     std::fill(wk.gate.begin(), wk.gate.begin() + nbx * n, T(1));
-    if (with_sech2) std::fill(wk.dgate.begin(), wk.dgate.begin() + nbx * n, T(0));
     return;
   }
   for (int64_t j = 0; j < nbx; ++j) {
     sample_column(a, *a.den, b, 0, j, wk);
     std::copy(wk.S.begin(), wk.S.begin() + n, wk.gate.begin() + j * n);
   }
-  if (with_sech2)
-    tanh_sech2_list(wk.gate.data(), wk.dgate.data(), nbx * n);
-  else
-    tanh_list(wk.gate.data(), nbx * n);
+  tanh_list(wk.gate.data(), nbx * n);
 }
 
 int64_t num_blocks(int64_t NX) { return (NX + kBlockX - 1) / kBlockX; }
@@ -394,7 +392,7 @@ void forward_separable(const Args<T>& a, const View<T, 5>& out, int num_threads)
         const int64_t b = task / nb, ix0 = (task % nb) * kBlockX;
         wk.geo.build(a, b, ix0);
         const int64_t nbx = wk.geo.nbx;
-        block_gate(a, b, wk, false);
+        block_gate(a, b, wk);
         for (int64_t c = 0; c < a.C; ++c) {
           for (int64_t j = 0; j < nbx; ++j) {
             sample_column(a, a.feat, b, c, j, wk);
@@ -496,18 +494,14 @@ void backward_separable(const Args<T>& a, const Grads<T>& gr, int num_threads) {
     const size_t u = static_cast<size_t>(b * nb + jb);
     const int64_t p0 = plo[u], np = std::max<int64_t>(0, phi[u] - p0 + 1);
     const size_t nbuf = static_cast<size_t>(np * a.geo.H * a.geo.W);
-    if (need_f) {
-      zero_unwritten(*gr.gfeat, b, jb);
-      if (wk.fplanes.size() < nbuf) wk.fplanes.assign(nbuf, T(0));
-    }
-    if (need_d) {
-      zero_unwritten(*gr.gden, b, jb);
-      if (wk.dplanes.size() < nbuf) wk.dplanes.assign(nbuf, T(0));
-    }
+    if (need_f) zero_unwritten(*gr.gfeat, b, jb);
+    if (need_d) zero_unwritten(*gr.gden, b, jb);
     if (np == 0) return;  // no visible item
+    if (wk.planes.size() < nbuf) wk.planes.assign(nbuf, T(0));  // flush() leaves it zero
+    T* planes = wk.planes.data();
     wk.geo.build(a, b, ix0);
     const int64_t nbx = wk.geo.nbx;
-    block_gate(a, b, wk, need_d);
+    block_gate(a, b, wk);
     if (need_d) std::fill(wk.dot.begin(), wk.dot.begin() + nbx * n, T(0));
     T* gb = wk.blk.data();
     const bool g_lines = G.stride[4] == 1;
@@ -543,20 +537,23 @@ void backward_separable(const Args<T>& a, const Grads<T>& gr, int num_threads) {
           const T* g = wk.gate.data() + j * n;
 #pragma omp simd
           for (int64_t i = 0; i < n; ++i) gj[i] *= g[i];
-          scatter_column(a, wk.fplanes.data(), p0, j, gj, wk);
+          scatter_column(a, planes, p0, j, gj, wk);
         }
       }
-      if (need_f) flush(*gr.gfeat, b, c, jb, wk.fplanes.data());
+      if (need_f) flush(*gr.gfeat, b, c, jb, planes);
     }
-    if (need_d) {
+    if (need_d) {  // dden: the scatter of dot * sech^2 (the density sample taken again)
       for (int64_t j = 0; j < nbx; ++j) {
+        if (!wk.geo.live(j)) continue;
+        sample_column(a, *a.den, b, 0, j, wk);
+        tanh_sech2_list(wk.S.data(), wk.s2.data(), n);
         T* dj = wk.dot.data() + j * n;
-        const T* s2 = wk.dgate.data() + j * n;
+        const T* s2 = wk.s2.data();
 #pragma omp simd
         for (int64_t i = 0; i < n; ++i) dj[i] *= s2[i];
-        scatter_column(a, wk.dplanes.data(), p0, j, dj, wk);
+        scatter_column(a, planes, p0, j, dj, wk);
       }
-      flush(*gr.gden, b, 0, jb, wk.dplanes.data());
+      flush(*gr.gden, b, 0, jb, planes);
     }
   };
   for (int64_t ph = 0; ph < K; ++ph) {
