@@ -44,7 +44,7 @@ model:
       - {class_name: Car, size: [3.9, 1.6, 1.56], rotations: [0.0, 1.57], bottom_height: -1.78,
          matched_threshold: 0.6, unmatched_threshold: 0.45}
 train:
-  epochs: 20
-  decay_epochs: [16]
+  epochs: 30
+  decay_epochs: [24]
   batch_size: 2
   seed: 0
