@@ -3,6 +3,11 @@
 // the validated arguments, the gate, and the test hooks. The math is stated in
 // frustum_sampling.h; the layouts and the work split here.
 //
+// Grid items under a separable projection with channel-strided features (the
+// default camera with NCDHW arrays) take separable_cpu.cpp instead, chosen per
+// call (separable_*_applies below; its own note states its layout and split).
+// What follows is about the other paths.
+//
 // Layouts: every array is a strided NumPy view (element strides); any strides
 // work (the upstream gradient G included: stride 0 where it is broadcast, e.g.
 // the gradient of out.sum()). Both passes compute with vector loops over C:
