@@ -362,23 +362,26 @@ struct WorkPool {
 
 }  // namespace
 
+// Grid items, a separable Q, and channel-strided features and density with rows of
+// unit stride (channels-last features have their own path).
 template <typename T>
-bool separable_forward_applies(const Args<T>& a, const View<T, 5>& out) {
-  if (a.pts || a.feat.stride[4] != 1 || out.stride[4] != 1) return false;
-  if (a.C > 1 && a.feat.stride[1] == 1) return false;  // channels-last: its own path
+bool separable_inputs(const Args<T>& a) {
+  if (a.pts || a.feat.stride[4] != 1 || (a.C > 1 && a.feat.stride[1] == 1)) return false;
   if (a.den && a.den->stride[4] != 1) return false;
   return separable_q(a.q, a.B);
 }
 
 template <typename T>
+bool separable_forward_applies(const Args<T>& a, const View<T, 5>& out) {
+  return out.stride[4] == 1 && separable_inputs(a);
+}
+
+template <typename T>
 bool separable_backward_applies(const Args<T>& a, const Grads<T>& gr) {
-  if (a.pts || a.feat.stride[4] != 1) return false;
-  if (a.C > 1 && a.feat.stride[1] == 1) return false;
-  if (a.den && a.den->stride[4] != 1) return false;
   // dF is dense (checked by the caller): NCDHW here, planes written whole
   if (gr.gfeat && ((a.C > 1 && gr.gfeat->stride[1] == 1) || gr.gfeat->stride[4] != 1))
     return false;
-  return separable_q(a.q, a.B);
+  return separable_inputs(a);
 }
 
 template <typename T>

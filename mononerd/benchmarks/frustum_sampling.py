@@ -216,6 +216,8 @@ def rows(quick: bool = False) -> list[Row]:
                 with torch.no_grad():
                     times[k] = timeit(lambda k=k, backend=backend:
                                       run_voxel(inputs[k], backend, None), repeat=r) * 1e3
+        if bw is True:
+            fb_reference_ms = times["reference"]
         moved = nbytes * (2 if bw else 1)
         floor_ms = moved / (copy_gbs * 1e9) * 1e3
         vals = dict(times)
@@ -229,7 +231,7 @@ def rows(quick: bool = False) -> list[Row]:
         out.append(Row("frustum_to_voxel", case, metric, vals, "ms", note))
     fb_floor_ms = 2 * nbytes / (copy_gbs * 1e9) * 1e3
     out.append(interleaved_row(grads, gouts, case, ref_repeat, floor_ms=fb_floor_ms))
-    out.append(uncached_row(grads, gouts, case, repeat, times_ref=out[1].values["reference"],
+    out.append(uncached_row(grads, gouts, case, repeat, times_ref=fb_reference_ms,
                             floor_ms=fb_floor_ms))
     out_mb = 4 * B * C * nz * ny * nx / 2**20
     grad_mb = 4 * B * (C + 1) * size["D"] * size["H"] * size["W"] / 2**20

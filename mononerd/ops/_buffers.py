@@ -81,7 +81,7 @@ def empty(shape: Sequence[int], dtype: torch.dtype,
     shape = tuple(int(s) for s in shape)
     if memory_format not in (torch.contiguous_format, torch.channels_last_3d):
         raise ValueError(f"empty: memory_format {memory_format} is not supported")
-    nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+    nbytes = math.prod(shape) * dtype.itemsize
     if nbytes < MIN_BYTES or not enabled() or torch.compiler.is_compiling():
         return torch.empty(shape, dtype=dtype, memory_format=memory_format)
     flat = torch.from_numpy(_take(nbytes)).view(dtype)

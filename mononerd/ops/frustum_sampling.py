@@ -398,9 +398,9 @@ def _fused_backward(g_out: Tensor, features: Tensor,
 def _(g_out, features, density, mats, points, grid_shape, origin, step, image_size,
       depth_range, need_features, need_density, backend):
     need_density = need_density and density is not None
-    grad_f = (torch.empty_like(features, memory_format=_memory_format(features))
+    grad_f = (_new_grad(features, _memory_format(features), cached=False)
               if need_features else features.new_empty((0,)))
-    grad_d = (torch.empty_like(density, memory_format=torch.contiguous_format)
+    grad_d = (_new_grad(density, torch.contiguous_format, cached=False)
               if need_density else features.new_empty((0,)))
     return grad_f, grad_d
 

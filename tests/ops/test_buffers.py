@@ -60,9 +60,11 @@ def test_layouts_size_limit_and_switches(small_cache, monkeypatch):
     assert not _buffers.enabled()
     _buffers.empty((4, 256), torch.float32)
     assert _buffers.held_bytes()[0] == t.numel() * 8
+    t.fill_(3.0)
     _buffers.release_buffers()
     assert _buffers.held_bytes() == (0, 0)
-    assert t.numel() == 360  # a released buffer lives on while its tensor does
+    assert torch.all(t == 3.0)  # a released buffer lives on while its tensor does
+    assert _buffers.empty(t.shape, t.dtype, torch.channels_last_3d).data_ptr() != t.data_ptr()
 
 
 def test_unused_buffers_kept_at_most_max_free(small_cache):

@@ -984,7 +984,8 @@ def _path_case(name: str):
     if "coarse" in name:  # few voxels, far apart in the frustum: sparse backward tiles
         grid = VoxelGrid(x=(1.5, 9.5), y=(-4.0, 4.0), z=(-2.0, 1.5), voxel_size=2.0)
     gated = "ungated" not in name
-    cam = tilted_cam() if "tilted" in name else None
+    # a yawed camera: the depth depends on y too, a projection the separable path does not take
+    cam = rotation_cam_from_grid(torch.float64) if "tilted" in name else None
     shape = (2, f.shape[1], *grid.shape)
     if "g_strided" in name:
         g = torch.randn(*shape[:-1], 2 * shape[-1], generator=gen)[..., ::2]
@@ -1033,17 +1034,6 @@ PATH_CASES = {
     "ncdhw_points": ["forward_sparse_tile", "backward_gather_transpose", "backward_channel_grad"],
     "ncdhw_points_one_channel": ["forward_one_channel"],
 }
-
-
-def tilted_cam(angle: float = 0.1) -> torch.Tensor:
-    """The pseudo-LiDAR camera turned about the grid's z axis: the camera depth then
-    depends on y as well as x (a projection the separable path does not take)."""
-    c, s = math.cos(angle), math.sin(angle)
-    rot = torch.tensor([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
-                       dtype=torch.float64)
-    cam = torch.tensor([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]],
-                       dtype=torch.float64)
-    return cam @ rot
 
 
 @needs_cpp
