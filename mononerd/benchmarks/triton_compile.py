@@ -1,6 +1,7 @@
 """Compile the Triton kernels for an H100 (sm_90) without a GPU and report what the
 compiled code costs: registers, spills, shared memory, atomics (by memory semantics),
-barriers and approximate exponentials per kernel.
+barriers and global loads (in all, and inside loops) and approximate exponentials per
+kernel.
 
 ``python -m mononerd.benchmarks.triton_compile`` prints one line per kernel and case.
 Run it whenever a Triton kernel changes (``tests/ops/test_triton_compile.py`` checks the
@@ -13,7 +14,9 @@ specialised as Triton's launcher would (argument dtypes, 16-byte alignment and
 divisibility) and compiled for ``GPUTarget("cuda", 90, 32)``; the bundled ``ptxas -v``
 gives registers, spills and stack, and the PTX is scanned for ``atom`` / ``red``
 instructions (with their ``.relaxed`` / ``.acq_rel`` / ... semantics), ``bar.sync`` and
-``ex2.approx``. Timings are not measured: nothing here runs on a GPU.
+``ld.global`` (in all, and inside loops: between a block label and a branch back to it)
+and ``ex2.approx``. The counts are static (instructions in the code, not executions).
+Timings are not measured: nothing here runs on a GPU.
 """
 
 from __future__ import annotations
@@ -61,6 +64,9 @@ class KernelReport:
     shared: int
     atomics: dict[str, int] = field(default_factory=dict)  # semantics -> count in PTX
     barriers: int = 0
+    loop_barriers: int = 0  # bar.sync inside a loop (executed once per iteration or more)
+    global_loads: int = 0
+    loop_loads: int = 0  # ld.global inside a loop
     approx_exp: int = 0
 
     def line(self) -> str:
@@ -68,7 +74,9 @@ class KernelReport:
         return (f"{self.case:<34} {self.kernel:<16} warps {self.num_warps:<2} "
                 f"regs {self.registers:<3} spills {self.spill_stores}/{self.spill_loads} B "
                 f"stack {self.stack} B smem {self.shared} B | atomics: {atoms} | "
-                f"bar.sync {self.barriers} | ex2.approx {self.approx_exp}")
+                f"bar.sync {self.barriers} ({self.loop_barriers} in loops) | "
+                f"ld.global {self.global_loads} ({self.loop_loads} in loops) | "
+                f"ex2.approx {self.approx_exp}")
 
 
 class _Recorder:
@@ -139,15 +147,36 @@ def compile_launch(launch: Launch, capability: int = 90):
 
 
 _INFO = re.compile(r"Used (\d+) registers")
+_BARRIER = re.compile(r"\bbar\.sync\b|\bbarrier\.sync\b")
+_LOAD = re.compile(r"\bld\.global")
+_LABEL = re.compile(r"^(\$L__BB\w+):")
+_BRANCH = re.compile(r"\bbra(?:\.uni)?\s+(\$L__BB\w+);")
 _SPILL = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
 _ATOM = re.compile(r"\b(?:atom|red)\.global(?:\.gpu|\.sys|\.cta)?\.?(relaxed|acq_rel|acquire|"
                    r"release|sc)?\.")
+
+
+def loop_lines(ptx: str) -> list[str]:
+    """The PTX lines inside a loop: between a block label and a later branch back to it
+    (each line once, however many loops hold it)."""
+    lines = ptx.splitlines()
+    labels = {}
+    inside = set()
+    for i, line in enumerate(lines):
+        m = _LABEL.match(line.strip())
+        if m:
+            labels[m.group(1)] = i
+        for target in _BRANCH.findall(line):
+            if target in labels:  # defined above: a back edge
+                inside.update(range(labels[target], i + 1))
+    return [lines[i] for i in sorted(inside)]
 
 
 def report(case: str, launch: Launch, capability: int = 90) -> KernelReport:
     """Compile ``launch`` and read its costs (see the module docstring)."""
     compiled = compile_launch(launch, capability)
     ptx = compiled.asm["ptx"]
+    loop = loop_lines(ptx)
     arch = f"sm_{capability}a" if capability == 90 else f"sm_{capability}"
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "k.ptx")
@@ -167,7 +196,10 @@ def report(case: str, launch: Launch, capability: int = 90) -> KernelReport:
                         num_warps=compiled.metadata.num_warps, registers=regs,
                         spill_stores=spill_st, spill_loads=spill_ld, stack=stack,
                         shared=compiled.metadata.shared, atomics=atomics,
-                        barriers=len(re.findall(r"\bbar\.sync\b|\bbarrier\.sync\b", ptx)),
+                        barriers=len(_BARRIER.findall(ptx)),
+                        loop_barriers=sum(1 for x in loop if _BARRIER.search(x)),
+                        global_loads=len(_LOAD.findall(ptx)),
+                        loop_loads=sum(1 for x in loop if _LOAD.search(x)),
                         approx_exp=len(re.findall(r"\bex2\.approx", ptx)))
 
 
@@ -220,6 +252,8 @@ def kitti_cases() -> list[tuple[str, Any, Callable[[], None]]]:
         ("frustum_to_voxel f32 NCDHW", tf, _frustum_case(torch.float32, False)),
         ("frustum_to_voxel f32 channels-last", tf, _frustum_case(torch.float32, True)),
         ("frustum_to_voxel f64 NCDHW", tf, _frustum_case(torch.float64, False)),
+        ("frustum_to_voxel f32 NCDHW C=64", tf,
+         _frustum_case(torch.float32, False, shape=(1, 64, 72, 80, 312))),
         ("volume_render f32 K=3 sdf", tv, _render_case(torch.float32)),
         ("volume_render f64 K=3 sdf", tv, _render_case(torch.float64)),
     ]

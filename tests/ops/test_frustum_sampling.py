@@ -327,9 +327,10 @@ def test_triton_matches_reference(cl):
 @needs_triton
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter's numpy meets inf/NaN
 def test_triton_at_gpu_block_sizes_with_several_programs_and_tails(monkeypatch):
-    """The launch the GPU gets (64 items a program, channel blocks of 32), here in the
-    interpreter: 4 item programs with a tail of 8 items and 2 channel blocks with a tail
-    of 5 channels, forward and backward equal to the reference."""
+    """The launch the GPU gets (32 items a program with more than 32 channels, channel
+    blocks of 32), here in the interpreter: 7 item programs with a tail of 8 items and 2
+    channel blocks with a tail of 5 channels, forward and backward equal to the
+    reference."""
     from mononerd.ops.triton import frustum_sampling as tri
 
     monkeypatch.setattr(tri, "_interpret", lambda: False)
@@ -338,7 +339,7 @@ def test_triton_at_gpu_block_sizes_with_several_programs_and_tails(monkeypatch):
     f, d = f.to(dev), d.to(dev)
     grid = VoxelGrid(x=(2.0, 7.0), y=(-2.5, 2.5), z=(-1.0, 1.0), voxel_size=(1.0, 0.5, 0.5))
     assert math.prod(grid.shape) == 200 and tri._launch_shape(f, None, (1, 37, *grid.shape))[
-        5:] == (64, 32, 2)
+        5:] == (32, 32, 2)
     proj = make_proj(1).to(dev)
 
     def op(backend):

@@ -6,12 +6,14 @@ run of the suite. Compile-only; nothing runs on a GPU."""
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import json
 import os
 import subprocess
 import sys
 
 import pytest
+import torch
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("triton") is None,
                                 reason="needs triton")
@@ -43,3 +45,42 @@ def test_frustum_backward_atomics_are_relaxed(reports):
 def test_no_register_spills(reports):
     for key, r in reports.items():
         assert r["spill_stores"] == 0 and r["spill_loads"] == 0, (key, r)
+
+
+def test_volume_render_loops_have_no_barrier_and_prefetch(reports):
+    """Each pixel's channels stay in its thread: no barrier (nor shared-memory round trip)
+    inside the plane loops, only the per-program reductions after them. The loop body
+    holds PF planes, each with its own loads (forward: field, t and K values; backward
+    with a values gradient: field, t and K values): PF x (K + 2) loads in the loop."""
+    from mononerd.ops.triton import volume_render as tv
+
+    for (case, kernel), r in reports.items():
+        if not kernel.startswith("vr_"):
+            continue
+        assert r["loop_barriers"] == 0 and r["shared"] <= 64, (case, kernel, r)
+        dtype = torch.float64 if "f64" in case else torch.float32
+        K = 3
+        pf = tv._prefetch(K + 1, dtype)
+        assert pf > 1 and r["loop_loads"] == pf * (K + 2), (case, kernel, r["loop_loads"], pf)
+
+
+def test_frustum_gather_is_compiled_once_for_any_channel_count(reports):
+    """The channel blocks are a loop, not copies of the 8-corner gather and scatter: with
+    C = 64 (two blocks) the kernels hold no more loads than with C = 32 (one block);
+    unrolled, they held 320 / 216 against 192 / 144."""
+    for kernel in ("fs_fwd_kernel", "fs_bwd_kernel"):
+        one = reports[("frustum_to_voxel f32 NCDHW", kernel)]
+        two = reports[("frustum_to_voxel f32 NCDHW C=64", kernel)]
+        assert two["loop_loads"] > 0 and two["global_loads"] <= one["global_loads"], (
+            kernel, one, two)
+
+
+def test_volume_render_compiles_once_for_every_plane_count():
+    """D is a runtime argument of both kernels (one compiled kernel for any plane count);
+    K, the channel count, stays a compile-time constant (the channels live in registers)."""
+    from mononerd.ops.triton import volume_render as tv
+
+    for kernel in (tv._vr_fwd_kernel, tv._vr_bwd_kernel):
+        params = inspect.signature(kernel.fn).parameters.values()  # jit or interpreted
+        constexprs = {p.name for p in params if "constexpr" in str(p.annotation)}
+        assert "D" not in constexprs and "K" in constexprs, constexprs

@@ -190,6 +190,24 @@ def test_gradcheck_triton_tiny():
     assert torch.autograd.gradcheck(f, (v, s, b))
 
 
+@pytest.mark.skipif(not TRITON_OK, reason="triton not runnable")
+@pytest.mark.parametrize("K, pf, D", [(0, 8, 1), (0, 8, 19), (3, 8, 5), (3, 8, 8), (3, 8, 19),
+                                      (7, 4, 9), (15, 2, 5), (31, 1, 3)])
+def test_triton_prefetch_ring(K, pf, D):
+    """The Triton loops march PF planes a step, each plane from its own slot of a register
+    ring (PF = 8, 8, 4, 2, 1 for K = 0, 3, 7, 15, 31 in float32): D below, at and past a
+    multiple of PF, so both loops end inside a step; 165 pixels make two programs of 128,
+    the second with a tail. The backward also reads dL/dw (the weights are returned)."""
+    from mononerd.ops.triton import volume_render as tri
+
+    assert tri._prefetch(K + 1, torch.float32) == pf
+    case = make_case(B=2, K=max(K, 1), D=D, H=3, W=55, seed=31 * K + D, surface=D % 2 == 1,
+                     device=device_for("triton"))
+    if K == 0:
+        case["values"] = None
+    assert_parity(case, "triton", ref_dtype=torch.float64, beta_tol=1e-4)
+
+
 # ----------------------------------------------------------------------------- edge cases
 
 
@@ -907,11 +925,9 @@ if TRITON_OK:
     from mononerd.ops.triton import volume_render as _tri_vr
 
     @triton.jit
-    def _offset_probe(rn_ptr, beta_ptr, out_ptr, HW, K, D, BK: tl.constexpr,
-                      BLOCK: tl.constexpr):
+    def _offset_probe(rn_ptr, beta_ptr, out_ptr, HW, K, D, BLOCK: tl.constexpr):
         """Stores, per batch item, the offset of its last element in [B, K, D, HW]."""
-        pid, b, offs, mask, rn, inv_beta, ch, cmask, vmask = _tri_vr._pixel_block(
-            rn_ptr, beta_ptr, HW, K, BK, BLOCK)
+        pid, b, offs, mask, rn, inv_beta = _tri_vr._pixel_block(rn_ptr, beta_ptr, HW, BLOCK)
         tl.store(out_ptr + b, _tri_vr._plane(b, K - 1, K, D - 1, D, HW) + (HW - 1))
 
 
@@ -926,6 +942,6 @@ def test_triton_offsets_are_int64_past_2_31():
     assert B * K * D * HW > 2**31
     rn = torch.zeros(B * HW)  # _pixel_block reads the ray norms of BLOCK pixels per item
     out = torch.zeros(B, dtype=torch.int64)
-    _offset_probe[(1, B)](rn, torch.ones(()), out, HW, K, D, BK=32, BLOCK=16)
+    _offset_probe[(1, B)](rn, torch.ones(()), out, HW, K, D, BLOCK=16)
     want = [((b * K + K - 1) * D + D - 1) * HW + HW - 1 for b in range(B)]
     assert out.tolist() == want

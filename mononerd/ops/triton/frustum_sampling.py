@@ -3,7 +3,8 @@
 
 One program handles BLOCK items (voxels of the grid, or points) of one batch item:
 it projects them (float64 coordinates, as the C++ kernel), builds the 8 trilinear
-corners, and gathers all C channels in blocks of BC. Any input strides work (they
+corners, and gathers all C channels in blocks of BC, in a runtime loop (one compiled
+copy of the 8-corner gather serves any C). Any input strides work (they
 are passed explicitly), so default and channels-last-3d tensors need no copy.
 The backward scatters with atomic adds (fast on a GPU, not bitwise reproducible;
 the CPU backend is the deterministic one). Runs on CUDA tensors, or on CPU tensors
@@ -147,7 +148,7 @@ def _fs_fwd_kernel(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, out_ptr,
     dtype = feat_ptr.dtype.element_ty
     obase = b.to(tl.int64) * os0 + iz * os2 + iy * os3 + ix * os4
     fbase = feat_ptr + b.to(tl.int64) * fs0
-    for cb in tl.static_range(NCB):
+    for cb in tl.range(0, NCB, disable_licm=True):  # a loop, not NCB copies of the gather
         cc = cb * BC + tl.arange(0, BC)
         cm = cc < C
         acc = tl.zeros([BLOCK, BC], dtype)
@@ -177,7 +178,7 @@ def _fs_bwd_kernel(feat_ptr, den_ptr, mats_ptr, pts_ptr, params_ptr, g_ptr, gf_p
     gbase = b.to(tl.int64) * gs0 + iz * gs2 + iy * gs3 + ix * gs4
     fbase = feat_ptr + b.to(tl.int64) * fs0
     dot = tl.zeros([BLOCK], dtype)
-    for cb in tl.static_range(NCB):
+    for cb in tl.range(0, NCB, disable_licm=True):
         cc = cb * BC + tl.arange(0, BC)
         cm = cc < C
         gm = ok[:, None] & cm[None, :]
@@ -223,7 +224,14 @@ def _launch_shape(features, points, out_shape):
     NZ, NY, NX = out_shape[2:]
     n_items = NZ * NY * NX
     # The interpreter pays per program and per op, not per element: few big programs.
-    block = min(1024, max(16, triton.next_power_of_2(n_items))) if _interpret() else 64
+    # On the GPU 64 items a program, 32 with more than one channel block: the compiler
+    # keeps the 8 corners' indices and weights in registers across the channel loop,
+    # and at 64 items the backward with C = 64 would spill (checked for sm_90 by
+    # mononerd.benchmarks.triton_compile).
+    if _interpret():
+        block = min(1024, max(16, triton.next_power_of_2(n_items)))
+    else:
+        block = 64 if C <= 32 else 32
     bc = min(32, triton.next_power_of_2(C))
     return B, C, NX, NY, n_items, block, bc, triton.cdiv(C, bc)
 

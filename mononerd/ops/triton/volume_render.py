@@ -1,20 +1,33 @@
 """Triton kernels of ``mononerd.ops.volume_render`` (math: ``volume_render.py``).
 
-One program renders BLOCK pixels of one batch item, marching the D planes in
-registers; the backward replays the ray from the far end (see the C++ header
-``csrc/volume_render/volume_render.h`` for the recursion). Inputs must be
-contiguous. Runs on CUDA tensors, or on CPU tensors under ``TRITON_INTERPRET=1``.
+Layout: one thread per pixel, each pixel's K channels in that thread's registers (K is
+a compile-time constant; channel sums and broadcasts never leave the thread), one
+program per BLOCK pixels of one batch item. The forward marches the D planes front to
+back; the backward replays the ray from the far end (the recursion is in the C++
+header ``csrc/volume_render/volume_render.h``). Neither loop has a barrier or a shared
+memory round trip.
 
-Offsets are int64 (the batch index is widened first, :func:`_plane`), so B K D H W may
-exceed 2^31. D stays a compile-time constant (one compiled kernel per plane count; a
-model uses one): with a runtime loop bound Triton's CPU interpreter, which the tests
-use, fails under NumPy 2 (it converts the bound with ``int()`` of a 1-element array).
-``tl.exp`` is Triton's fast exponential (``ex2.approx`` of ``x log2 e``): in float32
-its relative error grows with |x|, up to about 4e-6 for the transmittance exp(-P) with
-P < 87 (the cutoff), against ~1e-7 for an exactly rounded exp; kept, as the kernels
-are bandwidth-bound, and within the float32 tolerance (1e-5) of the parity tests.
-float64 uses libdevice's accurate exp, and so does the backward's dL/dbeta term, which
-is formed in float64 for float32 inputs too (:func:`_laplace_dsigma_dbeta`).
+Prefetch: a ray is a chain of dependent steps, so a thread that loaded one plane at a
+time would keep one plane's loads in flight and wait a memory latency per plane. The
+loop body is unrolled over PF planes, each with its own slot of a register ring: slot j
+is consumed by plane d + j and refilled at once with plane d + j + PF, so PF planes'
+loads (PF x (K + 1) per thread in the forward) are in flight while a plane computes,
+with no register moves between slots (a move would wait for its load). PF is chosen per
+call to keep about ``IN_FLIGHT_BYTES`` of loads in flight per thread (:func:`_prefetch`).
+
+D is a runtime argument (one compiled kernel serves every plane count); the plane loops
+are ``while`` loops because Triton's CPU interpreter, which the tests use, cannot take a
+runtime bound in ``range`` under NumPy 2 (it converts it with ``int()`` of a 1-element
+array). Offsets are int64 (the batch index is widened first, :func:`_plane`), so
+B K D H W may exceed 2^31. Inputs must be contiguous. Runs on CUDA tensors, or on CPU
+tensors under ``TRITON_INTERPRET=1``.
+
+``tl.exp`` is Triton's fast exponential (``ex2.approx`` of ``x log2 e``): in float32 its
+relative error grows with |x|, up to about 4e-6 for the transmittance exp(-P) with
+P < 87 (the cutoff), against ~1e-7 for an exactly rounded exp; kept, as the kernels are
+bandwidth-bound, and within the float32 tolerance (1e-5) of the parity tests. float64
+uses libdevice's accurate exp, and so does the backward's dL/dbeta term, which is formed
+in float64 for float32 inputs too (:func:`_laplace_dsigma_dbeta`).
 """
 
 from __future__ import annotations
@@ -24,6 +37,11 @@ import triton
 import triton.language as tl
 
 from mononerd.ops.triton import device_guard
+
+# Bytes of loads a thread keeps in flight (PF planes of its loads per plane), and the
+# most planes in flight; see _prefetch.
+IN_FLIGHT_BYTES = 128
+MAX_PF = 8
 
 
 @triton.jit
@@ -67,71 +85,105 @@ def _plane(b, c, n, d, D, HW):
 
 
 @triton.jit
-def _pixel_block(rn_ptr, beta_ptr, HW, K, BK: tl.constexpr, BLOCK: tl.constexpr):
+def _pixel_block(rn_ptr, beta_ptr, HW, BLOCK: tl.constexpr):
     """This program's pixels (BLOCK of batch item b, b as int64 so that every offset
-    built from it is int64), their ray norms, 1/beta, channel masks."""
+    built from it is int64), their ray norms and 1/beta."""
     pid = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
     offs = pid * BLOCK + tl.arange(0, BLOCK)
     mask = offs < HW
     rn = tl.load(rn_ptr + b * HW + offs, mask=mask, other=0.0)
     inv_beta = 1.0 / tl.load(beta_ptr).to(rn.dtype)
-    ch = tl.arange(0, BK)
-    cmask = ch < K
-    vmask = cmask[:, None] & mask[None, :]
-    return pid, b, offs, mask, rn, inv_beta, ch, cmask, vmask
+    return pid, b, offs, mask, rn, inv_beta
+
+
+@triton.jit
+def _load_channels(ptr, b, d, offs, m, D, HW, K: tl.constexpr):
+    """Plane d of the K channels of a [B, K, D, HW] tensor at this program's pixels, as a
+    tuple of K vectors (zeros where ``m`` is false)."""
+    v = ()
+    for c in tl.static_range(K):
+        v = v + (tl.load(ptr + _plane(b, c, K, d, D, HW) + offs, mask=m, other=0.0),)
+    return v
+
+
+@triton.jit
+def _store_channels(ptr, v, b, d, offs, m, D, HW, K: tl.constexpr):
+    for c in tl.static_range(K):
+        tl.store(ptr + _plane(b, c, K, d, D, HW) + offs, v[c], mask=m)
+
+
+@triton.jit
+def _fwd_slot(values_ptr, field_ptr, t_ptr, b, d, offs, mask, D, HW, K: tl.constexpr):
+    """What the forward reads for plane d: (field, values tuple, t[d + 1]); zeros for a
+    plane past D."""
+    m = mask & (d < D)
+    f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=m, other=0.0)
+    t1 = tl.load(t_ptr + b * (D + 1) + d + 1, mask=d < D, other=0.0)
+    return f, _load_channels(values_ptr, b, d, offs, m, D, HW, K), t1
 
 
 @triton.jit
 def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_ptr,
                    out_v_ptr, out_d_ptr, out_o_ptr, out_w_ptr, kstop_ptr, pstop_ptr, neg_ptr,
-                   HW, K, D: tl.constexpr, CUTOFF: tl.constexpr, SDF: tl.constexpr,
-                   HAS_V: tl.constexpr, WRITE_W: tl.constexpr, BK: tl.constexpr,
-                   BLOCK: tl.constexpr):
-    pid, b, offs, mask, rn, inv_beta, ch, cmask, vmask = _pixel_block(rn_ptr, beta_ptr, HW, K,
-                                                                     BK, BLOCK)
-    trans = tl.full([BLOCK], 1.0, rn.dtype)
-    opac = tl.zeros([BLOCK], rn.dtype)
-    dep = tl.zeros([BLOCK], rn.dtype)
-    acc = tl.zeros([BK, BLOCK], rn.dtype)
+                   HW, D, K: tl.constexpr, CUTOFF: tl.constexpr, SDF: tl.constexpr,
+                   WRITE_W: tl.constexpr, PF: tl.constexpr, BLOCK: tl.constexpr):
+    pid, b, offs, mask, rn, inv_beta = _pixel_block(rn_ptr, beta_ptr, HW, BLOCK)
+    dt = rn.dtype
+    trans = tl.full([BLOCK], 1.0, dt)
+    opac = tl.zeros([BLOCK], dt)
+    dep = tl.zeros([BLOCK], dt)
+    acc = ()
+    for _c in tl.static_range(K):
+        acc = acc + (tl.zeros([BLOCK], dt),)
     # log-transmittance as a compensated sum P + Pc (TwoSum), no float64 needed
-    P = tl.zeros([BLOCK], rn.dtype)
-    Pc = tl.zeros([BLOCK], rn.dtype)
-    pst = tl.zeros([BLOCK], rn.dtype)
-    pst_lo = tl.zeros([BLOCK], rn.dtype)
+    P = tl.zeros([BLOCK], dt)
+    Pc = tl.zeros([BLOCK], dt)
+    pst = tl.zeros([BLOCK], dt)
+    pst_lo = tl.zeros([BLOCK], dt)
     kst = tl.full([BLOCK], 0, tl.int32) + D
     neg = tl.zeros([BLOCK], tl.int32)  # a negative density (invalid input) was seen
-    for d in range(0, D):
-        t0 = tl.load(t_ptr + b * (D + 1) + d)
-        t1 = tl.load(t_ptr + b * (D + 1) + d + 1)
-        f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
-        if SDF:
-            sigma, _ = _laplace(f, inv_beta)
-        else:
-            sigma = f
-            neg = neg | (f < 0).to(tl.int32)
-        tau = sigma * ((t1 - t0) * rn)
-        E = tl.exp(-tau)
-        w = trans * _neg_expm1(-tau, E)
-        opac += w
-        dep += w * (0.5 * (t0 + t1))
-        if WRITE_W:
-            tl.store(out_w_ptr + _plane(b, 0, 1, d, D, HW) + offs, w, mask=mask)
-        if HAS_V:
-            v = tl.load(values_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :],
-                        mask=vmask, other=0.0)
-            acc += w[None, :] * v
-        Pn = P + tau
-        bb = Pn - P
-        err = (P - (Pn - bb)) + (tau - bb)
-        # a NaN tau stops the ray as the cutoff does (P_k stays finite for the backward)
-        cross = (kst == D) & ((Pn > CUTOFF) | (Pn != Pn))
-        pst = tl.where(cross, P, pst)
-        pst_lo = tl.where(cross, Pc, pst_lo)
-        kst = tl.where(cross, d, kst)
-        Pc += err
-        P = Pn
-        trans = trans * E
+    t0 = tl.load(t_ptr + b * (D + 1))
+    ring = ()
+    for j in tl.static_range(PF):
+        ring = ring + (_fwd_slot(values_ptr, field_ptr, t_ptr, b, j, offs, mask, D, HW, K),)
+    d0 = 0
+    while d0 < D:
+        for j in tl.static_range(PF):
+            d = d0 + j
+            f, v, t1 = ring[j]
+            ring = ring[:j] + (_fwd_slot(values_ptr, field_ptr, t_ptr, b, d + PF, offs, mask,
+                                         D, HW, K),) + ring[j + 1:]
+            if SDF:
+                sigma, _ = _laplace(f, inv_beta)
+            else:
+                sigma = f
+                neg = neg | (f < 0).to(tl.int32)
+            # tau = 0 past D leaves every sum below as it is
+            tau = tl.where(d < D, sigma * ((t1 - t0) * rn), 0.0)
+            E = tl.exp(-tau)
+            w = trans * _neg_expm1(-tau, E)
+            opac += w
+            dep += w * (0.5 * (t0 + t1))
+            if WRITE_W:
+                tl.store(out_w_ptr + _plane(b, 0, 1, d, D, HW) + offs, w, mask=mask & (d < D))
+            new_acc = ()
+            for c in tl.static_range(K):
+                new_acc = new_acc + (acc[c] + w * v[c],)
+            acc = new_acc
+            Pn = P + tau
+            bb = Pn - P
+            err = (P - (Pn - bb)) + (tau - bb)
+            # a NaN tau stops the ray as the cutoff does (P_k stays finite for the backward)
+            cross = (kst == D) & ((Pn > CUTOFF) | (Pn != Pn))
+            pst = tl.where(cross, P, pst)
+            pst_lo = tl.where(cross, Pc, pst_lo)
+            kst = tl.where(cross, d, kst)
+            Pc += err
+            P = Pn
+            trans = trans * E
+            t0 = t1
+        d0 += PF
     bgd = tl.load(bgd_ptr + b)
     tl.store(out_d_ptr + b * HW + offs, dep + (1.0 - opac) * bgd, mask=mask)
     tl.store(out_o_ptr + b * HW + offs, opac, mask=mask)
@@ -140,36 +192,48 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     p_lo = tl.where(kst == D, Pc, pst_lo).to(tl.float64)
     tl.store(pstop_ptr + b * HW + offs, p_hi + p_lo, mask=mask)
     tl.store(neg_ptr + b * tl.num_programs(0) + pid, tl.max(neg, axis=0))
-    if HAS_V:
-        bgv = tl.load(bgv_ptr + ch, mask=cmask, other=0.0)
-        res = acc + (1.0 - opac)[None, :] * bgv[:, None]
-        tl.store(out_v_ptr + _plane(b, ch[:, None], K, 0, 1, HW) + offs[None, :], res, mask=vmask)
+    for c in tl.static_range(K):
+        res = acc[c] + (1.0 - opac) * tl.load(bgv_ptr + c)
+        tl.store(out_v_ptr + _plane(b, c, K, 0, 1, HW) + offs, res, mask=mask)
+
+
+@triton.jit
+def _bwd_slot(values_ptr, field_ptr, t_ptr, gw_ptr, b, d, offs, mask, D, HW,
+              K: tl.constexpr, HAS_GW: tl.constexpr):
+    """What the backward reads for plane d: (field, t[d], dL/dw, values tuple); zeros for
+    a plane before 0. The values are read only when K > 0 (there is a values gradient)."""
+    m = mask & (d >= 0)
+    f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=m, other=0.0)
+    t0 = tl.load(t_ptr + b * (D + 1) + d, mask=d >= 0, other=0.0)
+    if HAS_GW:
+        gw = tl.load(gw_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=m, other=0.0)
+    else:
+        gw = f
+    return f, t0, gw, _load_channels(values_ptr, b, d, offs, m, D, HW, K)
 
 
 @triton.jit
 def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_ptr,
                    kstop_ptr, pstop_ptr, gv_ptr, gd_ptr, go_ptr, gw_ptr,
-                   grad_v_ptr, grad_f_ptr, grad_beta_ptr,
-                   HW, K, D: tl.constexpr, SDF: tl.constexpr, HAS_V: tl.constexpr,
-                   HAS_GV: tl.constexpr, HAS_GW: tl.constexpr, WRITE_GV: tl.constexpr,
-                   BK: tl.constexpr, BLOCK: tl.constexpr):
-    pid, b, offs, mask, rn, inv_beta, ch, cmask, vmask = _pixel_block(rn_ptr, beta_ptr, HW, K,
-                                                                     BK, BLOCK)
+                   grad_v_ptr, grad_f_ptr, grad_beta_ptr, HW, D,
+                   K: tl.constexpr, SDF: tl.constexpr, HAS_GW: tl.constexpr,
+                   WRITE_GV: tl.constexpr, PF: tl.constexpr, BLOCK: tl.constexpr):
+    """K is the channel count when there is a values gradient (dL/d out_values), else 0:
+    the values enter dL/dw only through it."""
+    pid, b, offs, mask, rn, inv_beta = _pixel_block(rn_ptr, beta_ptr, HW, BLOCK)
+    dt = rn.dtype
     bgd = tl.load(bgd_ptr + b)
     g_d = tl.load(gd_ptr + b * HW + offs, mask=mask, other=0.0)
     g_d64 = g_d.to(tl.float64)
     g_ot = (tl.load(go_ptr + b * HW + offs, mask=mask, other=0.0).to(tl.float64)
             - g_d64 * bgd.to(tl.float64))
-    g_v = tl.zeros([BK, BLOCK], rn.dtype)
-    if HAS_GV:
-        g_v = tl.load(gv_ptr + _plane(b, ch[:, None], K, 0, 1, HW) + offs[None, :], mask=vmask,
-                      other=0.0)
-        bgv = tl.load(bgv_ptr + ch, mask=cmask, other=0.0)
-        g_ot -= tl.sum(g_v.to(tl.float64) * bgv.to(tl.float64)[:, None], axis=0)
+    g_v = _load_channels(gv_ptr, b, 0, offs, mask, 1, HW, K)
+    for c in tl.static_range(K):
+        g_ot -= g_v[c].to(tl.float64) * tl.load(bgv_ptr + c).to(tl.float64)
     kst = tl.load(kstop_ptr + b * HW + offs, mask=mask, other=0)
     pstop = tl.load(pstop_ptr + b * HW + offs, mask=mask, other=0.0)
-    run = pstop.to(rn.dtype)  # P_{k+1} as the pair run + run_lo
-    run_lo = (pstop - run.to(tl.float64)).to(rn.dtype)
+    run = pstop.to(dt)  # P_{k+1} as the pair run + run_lo
+    run_lo = (pstop - run.to(tl.float64)).to(dt)
     # e_k, R_{k+1}, dL/dtau and dL/dsigma in float64, as in the C++ kernel: dL/dtau_k =
     # T_{k+1} (e_k - R_{k+1}) is a difference of close numbers, and dL/dbeta sums
     # dL/dsigma d sigma/d beta over every sample, terms of both signs: in float32 their
@@ -187,60 +251,82 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     else:
         sigma_stop = f_stop
     tau_stop = sigma_stop * ((t1_stop - t0_stop) * rn)
-    behind = tl.where(stopped & (tau_stop != tau_stop), float("nan"), 0.0).to(rn.dtype)
+    behind = tl.where(stopped & (tau_stop != tau_stop), float("nan"), 0.0).to(dt)
     t_next = tl.where(kst == D, tl.exp(-run) * (1.0 - run_lo), behind)  # T_D
     g_beta = tl.zeros([BLOCK], tl.float64)
     inv_beta64 = 1.0 / tl.load(beta_ptr).to(tl.float64)  # beta is exact in float64
-    for i in range(0, D):
-        d = D - 1 - i
-        t0 = tl.load(t_ptr + b * (D + 1) + d)
-        t1 = tl.load(t_ptr + b * (D + 1) + d + 1)
-        e = g_ot + g_d64 * (0.5 * (t0 + t1)).to(tl.float64)
-        if HAS_GW:
-            e += tl.load(gw_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask,
-                         other=0.0).to(tl.float64)
-        if HAS_GV:
-            v = tl.load(values_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :],
-                        mask=vmask, other=0.0)
-            e += tl.sum(g_v.to(tl.float64) * v.to(tl.float64), axis=0)
-        f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=mask, other=0.0)
-        if SDF:
-            sigma, dsds = _laplace(f, inv_beta)
-        else:
-            sigma = f
-            dsds = tl.full([BLOCK], 1.0, rn.dtype)
-        scale = (t1 - t0) * rn
-        tau = sigma * scale
-        E = tl.exp(-tau)
-        alpha = _neg_expm1(-tau, E)
-        active = d <= kst
-        at_stop = d == kst
-        s_hi = run - tau
-        bb = s_hi - run
-        err = (run - (s_hi - bb)) + (-tau - bb)
-        p_hi = tl.where(at_stop, run, s_hi)
-        p_lo = tl.where(at_stop, run_lo, run_lo + err)
-        t_ex = tl.where(active, tl.exp(-tl.where(active, p_hi, 0.0)) * (1.0 - p_lo), behind)
-        run = tl.where(active, p_hi, run)
-        run_lo = tl.where(active, p_lo, run_lo)
-        g_tau = t_next.to(tl.float64) * (e - R)
-        R = alpha.to(tl.float64) * e + E.to(tl.float64) * R
-        t_next = t_ex
-        g_sigma = g_tau * scale.to(tl.float64)
-        tl.store(grad_f_ptr + _plane(b, 0, 1, d, D, HW) + offs,
-                 (g_sigma * dsds.to(tl.float64)).to(rn.dtype), mask=mask)
-        if SDF:
-            g_beta += g_sigma * _laplace_dsigma_dbeta(f.to(tl.float64), inv_beta64)
-        if WRITE_GV:
-            gvo = g_v * (t_ex * alpha)[None, :]
-            tl.store(grad_v_ptr + _plane(b, ch[:, None], K, d, D, HW) + offs[None, :], gvo,
-                     mask=vmask)
+    t1 = tl.load(t_ptr + b * (D + 1) + D)
+    ring = ()
+    for j in tl.static_range(PF):
+        ring = ring + (_bwd_slot(values_ptr, field_ptr, t_ptr, gw_ptr, b, D - 1 - j, offs,
+                                 mask, D, HW, K, HAS_GW),)
+    i0 = 0
+    while i0 < D:
+        for j in tl.static_range(PF):
+            d = D - 1 - (i0 + j)
+            f, t0, gw, v = ring[j]
+            ring = ring[:j] + (_bwd_slot(values_ptr, field_ptr, t_ptr, gw_ptr, b, d - PF,
+                                         offs, mask, D, HW, K, HAS_GW),) + ring[j + 1:]
+            e = g_ot + g_d64 * (0.5 * (t0 + t1)).to(tl.float64)
+            if HAS_GW:
+                e += gw.to(tl.float64)
+            for c in tl.static_range(K):
+                e += g_v[c].to(tl.float64) * v[c].to(tl.float64)
+            if SDF:
+                sigma, dsds = _laplace(f, inv_beta)
+            else:
+                sigma = f
+                dsds = tl.full([BLOCK], 1.0, dt)
+            scale = tl.where(d >= 0, (t1 - t0) * rn, 0.0)  # tau = 0 before plane 0
+            tau = sigma * scale
+            E = tl.exp(-tau)
+            alpha = _neg_expm1(-tau, E)
+            active = d <= kst
+            at_stop = d == kst
+            s_hi = run - tau
+            bb = s_hi - run
+            err = (run - (s_hi - bb)) + (-tau - bb)
+            p_hi = tl.where(at_stop, run, s_hi)
+            p_lo = tl.where(at_stop, run_lo, run_lo + err)
+            t_ex = tl.where(active, tl.exp(-tl.where(active, p_hi, 0.0)) * (1.0 - p_lo), behind)
+            run = tl.where(active, p_hi, run)
+            run_lo = tl.where(active, p_lo, run_lo)
+            g_tau = t_next.to(tl.float64) * (e - R)
+            R = alpha.to(tl.float64) * e + E.to(tl.float64) * R
+            t_next = t_ex
+            g_sigma = g_tau * scale.to(tl.float64)
+            # planes before 0 (the last loop step's tail) store nothing and add nothing
+            tl.store(grad_f_ptr + _plane(b, 0, 1, d, D, HW) + offs,
+                     (g_sigma * dsds.to(tl.float64)).to(dt), mask=mask & (d >= 0))
+            if SDF:
+                g_beta += tl.where(d >= 0, g_sigma * _laplace_dsigma_dbeta(f.to(tl.float64),
+                                                                            inv_beta64), 0.0)
+            if WRITE_GV:
+                coef = t_ex * alpha
+                gvo = ()
+                for c in tl.static_range(K):
+                    gvo = gvo + (g_v[c] * coef,)
+                _store_channels(grad_v_ptr, gvo, b, d, offs, mask & (d >= 0), D, HW, K)
+            t1 = t0
+        i0 += PF
     nprog = tl.num_programs(0)
     tl.store(grad_beta_ptr + b * nprog + pid, tl.sum(tl.where(mask, g_beta, 0.0), axis=0))
 
 
 def _block(hw: int) -> int:
+    """Pixels per program: one per thread, 128 (4 warps) from 128 pixels on."""
     return 128 if hw >= 128 else max(16, triton.next_power_of_2(hw))
+
+
+def _warps(block: int) -> int:
+    return max(1, min(4, block // 32))
+
+
+def _prefetch(loads_per_plane: int, dtype: torch.dtype) -> int:
+    """Planes in flight per thread (PF): about IN_FLIGHT_BYTES, 1 to MAX_PF planes (at
+    the KITTI size, B = 1, float32, K = 3: 8 planes, 3.2 MB in flight on the GPU)."""
+    per_plane = loads_per_plane * torch.empty((), dtype=dtype).element_size()
+    return max(1, min(MAX_PF, IN_FLIGHT_BYTES // per_plane))
 
 
 def forward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, return_weights,
@@ -269,9 +355,9 @@ def forward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, retu
         _vr_fwd_kernel[grid](
             values if values is not None else dummy, field, beta, t, ray_norm,
             bg_value if K > 0 else dummy, bg_depth, out_v if K > 0 else dummy, depth, opacity,
-            weights if return_weights else dummy, kstop, pstop, negative, HW, K, D,
-            CUTOFF=cutoff, SDF=sdf_mode, HAS_V=K > 0, WRITE_W=return_weights,
-            BK=max(1, triton.next_power_of_2(max(K, 1))), BLOCK=BLOCK)
+            weights if return_weights else dummy, kstop, pstop, negative, HW, D, K=K,
+            CUTOFF=cutoff, SDF=sdf_mode, WRITE_W=return_weights, PF=_prefetch(K + 1, dt),
+            BLOCK=BLOCK, num_warps=_warps(BLOCK))
     return out_v, depth, opacity, weights, kstop, pstop, negative
 
 
@@ -294,14 +380,16 @@ def backward(values, field, sdf_mode, beta, t, ray_norm, bg_value, bg_depth, kst
     if write_gv and not has_gv:
         grad_v.zero_()
         write_gv = False
+    kk = K if has_gv else 0  # the kernel reads values and dL/d out_values only with both
+    gw = g_weights is not None
     dummy = field
     with device_guard(field):
         _vr_bwd_kernel[(nprog, B)](
-            values if K > 0 else dummy, field, beta, t, ray_norm, bg_value if K > 0 else dummy,
-            bg_depth, kstop, pstop, g_values if has_gv else dummy, g_depth, g_opacity,
-            g_weights if g_weights is not None else dummy, grad_v if write_gv else dummy,
-            grad_f, partial, HW, K, D, SDF=sdf_mode, HAS_V=K > 0, HAS_GV=has_gv,
-            HAS_GW=g_weights is not None, WRITE_GV=write_gv,
-            BK=max(1, triton.next_power_of_2(max(K, 1))), BLOCK=BLOCK)
+            values if kk > 0 else dummy, field, beta, t, ray_norm,
+            bg_value if kk > 0 else dummy, bg_depth, kstop, pstop,
+            g_values if kk > 0 else dummy, g_depth, g_opacity, g_weights if gw else dummy,
+            grad_v if write_gv else dummy, grad_f, partial, HW, D, K=kk, SDF=sdf_mode,
+            HAS_GW=gw, WRITE_GV=write_gv, PF=_prefetch(1 + gw + kk, dt), BLOCK=BLOCK,
+            num_warps=_warps(BLOCK))
     grad_beta = partial.sum().to(dt) if sdf_mode else torch.zeros((), device=dev, dtype=dt)
     return grad_v, grad_f, grad_beta
