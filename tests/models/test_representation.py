@@ -284,8 +284,11 @@ def test_batch_of_two_equals_two_batches_of_one(tiny_data):
     freeze_norm_stats(m)
     o2, g2 = _run(m, batch)
     singles = [_run(m, select(batch, i)) for i in range(2)]
+    # float32: the convolutions' kernels depend on the batch size, so the two runs round
+    # differently (rgb 1.1e-5 on an AMD EPYC without AVX-512, less with it); a frame that
+    # leaked into the other would be off by far more
     for k in ("volume", "rgb", "depth"):
-        assert _rel(o2[k], torch.cat([s[0][k] for s in singles])) <= 1e-5, k
+        assert _rel(o2[k], torch.cat([s[0][k] for s in singles])) <= 5e-5, k
     for k in o2["losses"]:
         mean = 0.5 * (singles[0][0]["losses"][k] + singles[1][0]["losses"][k])
         assert _rel(o2["losses"][k], mean) <= 1e-5, k

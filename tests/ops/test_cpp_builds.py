@@ -90,7 +90,8 @@ def test_selection_follows_the_cpu_and_MONONERD_ISA():
 def test_every_built_module_imports_next_to_the_other():
     """Each kernel module the build left in the package imports after the baseline one
     (both bind the same C++ types: a type registered globally by the first made the
-    second's import fail, and the AVX-512 build was silently never used)."""
+    second's import fail, and the AVX-512 build was silently never used). The AVX-512
+    module is imported only where the CPU has AVX-512, as the loader does."""
     import importlib.machinery
 
     import mononerd
@@ -100,13 +101,15 @@ def test_every_built_module_imports_next_to_the_other():
                     if p.name.startswith("_C") and
                     p.name.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))})
     assert "_C" in built
+    # without AVX-512 the AVX-512 module's code stops the process (SIGILL)
+    built = [b for b in built if b != "_C_avx512" or _ext._C_BASE.cpu_has_avx512()]
     code = ("import importlib, sys\n"
             "import mononerd._C\n"
             "for name in sys.argv[1:]:\n"
             "    importlib.import_module('mononerd.' + name)\n")
     run = subprocess.run([sys.executable, "-c", code, *built], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
-    if "_C_avx512" in built and _ext._C_BASE.cpu_has_avx512():
+    if "_C_avx512" in built:
         assert "avx512" in MODULES
         if os.environ.get("MONONERD_ISA", "auto").strip().lower() in ("auto", ""):
             assert _ext.backends()["cpp_isa"] == "avx512"
