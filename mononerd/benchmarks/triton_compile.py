@@ -1,7 +1,7 @@
 """Compile the Triton kernels for an H100 (sm_90) without a GPU and report what the
 compiled code costs: registers, spills, shared memory, atomics (by memory semantics),
-barriers and global loads (in all, and inside loops) and approximate exponentials per
-kernel.
+barriers and global loads (in all, and inside loops), loads a loop waits for in the
+iteration that issues them, and approximate exponentials per kernel.
 
 ``python -m mononerd.benchmarks.triton_compile`` prints one line per kernel and case.
 Run it whenever a Triton kernel changes (``tests/ops/test_triton_compile.py`` checks the
@@ -15,8 +15,11 @@ divisibility) and compiled for ``GPUTarget("cuda", 90, 32)``; the bundled ``ptxa
 gives registers, spills and stack, and the PTX is scanned for ``atom`` / ``red``
 instructions (with their ``.relaxed`` / ``.acq_rel`` / ... semantics), ``bar.sync`` and
 ``ld.global`` (in all, and inside loops: between a block label and a branch back to it)
-and ``ex2.approx``. The counts are static (instructions in the code, not executions).
-Timings are not measured: nothing here runs on a GPU.
+and ``ex2.approx``; in the SASS (the bundled ``cuobjdump -sass``), the loads in a loop
+that the same iteration reads (:func:`loop_loads_waited`: the warp waits for them there,
+where a prefetch is read only in a later iteration). The counts are static
+(instructions in the code, not executions). Timings are not measured: nothing here
+runs on a GPU.
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ class KernelReport:
     loop_barriers: int = 0  # bar.sync inside a loop (executed once per iteration or more)
     global_loads: int = 0
     loop_loads: int = 0  # ld.global inside a loop
+    loop_loads_waited: int = 0  # SASS loads in a loop read before its back edge
     approx_exp: int = 0
 
     def line(self) -> str:
@@ -75,7 +79,8 @@ class KernelReport:
                 f"regs {self.registers:<3} spills {self.spill_stores}/{self.spill_loads} B "
                 f"stack {self.stack} B smem {self.shared} B | atomics: {atoms} | "
                 f"bar.sync {self.barriers} ({self.loop_barriers} in loops) | "
-                f"ld.global {self.global_loads} ({self.loop_loads} in loops) | "
+                f"ld.global {self.global_loads} ({self.loop_loads} in loops, "
+                f"{self.loop_loads_waited} waited in their iteration) | "
                 f"ex2.approx {self.approx_exp}")
 
 
@@ -172,6 +177,68 @@ def loop_lines(ptx: str) -> list[str]:
     return [lines[i] for i in sorted(inside)]
 
 
+_SASS = re.compile(r"/\*([0-9a-f]{4,})\*/\s+(.*?)\s*;")
+_SASS_BRANCH = re.compile(r"\bBRA\s+(?:`\(\.L_x_\d+\)\s*)?0x([0-9a-f]+)")
+_SASS_REG = re.compile(r"\bR(\d+)(\.64|\.128)?")
+_SASS_WIDTH = {None: 1, ".64": 2, ".128": 4}
+
+
+def sass_instructions(cubin: str) -> list[tuple[int, str]]:
+    """(address, instruction text) of each instruction of a cubin, read with the bundled
+    ``cuobjdump -sass``."""
+    tool = os.path.join(os.path.dirname(_ptxas()), "cuobjdump")
+    text = subprocess.run([tool, "-sass", cubin], capture_output=True, text=True,
+                          check=True).stdout
+    return [(int(a, 16), t) for a, t in _SASS.findall(text)]
+
+
+def _registers(operands: str) -> set[int]:
+    out: set[int] = set()
+    for m in _SASS_REG.finditer(operands):
+        first = int(m.group(1))
+        out.update(range(first, first + _SASS_WIDTH[m.group(2)]))
+    return out
+
+
+def _operands(insn: str) -> tuple[str, list[str]]:
+    """Opcode and operands of a SASS instruction (its guard predicate dropped)."""
+    op, _, rest = re.sub(r"^@!?U?P\w+\s+", "", insn).partition(" ")
+    return op, [o.strip() for o in rest.split(",")] if rest else []
+
+
+def loop_loads_waited(insns: list[tuple[int, str]]) -> int:
+    """Global loads inside a SASS loop whose result is read before the loop's back-edge
+    branch: the warp waits there for them in the iteration that issued them. A load that
+    prefetches for the next iteration is read only after the branch. (Straight-line
+    scan of each loop body, from its target to its backward branch.)"""
+    waited, seen = 0, set()
+    for i, (addr, text) in enumerate(insns):
+        m = _SASS_BRANCH.search(text)
+        if not m or int(m.group(1), 16) >= addr:
+            continue
+        start = next(j for j, (a, _) in enumerate(insns) if a >= int(m.group(1), 16))
+        for k in range(start, i + 1):
+            op, ops = _operands(insns[k][1])
+            if k in seen or not op.startswith("LDG"):
+                continue
+            seen.add(k)
+            first = int(re.match(r"R(\d+)", ops[0]).group(1))
+            width = 4 if ".128" in op else 2 if ".64" in op else 1
+            pending = set(range(first, first + width))
+            for j in range(k + 1, i + 1):
+                op2, ops2 = _operands(insns[j][1])
+                writes = (bool(ops2) and re.match(r"R\d+", ops2[0]) is not None
+                          and not op2.startswith(("ST", "RED", "ATOM")))
+                if _registers(", ".join(ops2[1:] if writes else ops2)) & pending:
+                    waited += 1
+                    break
+                if writes:
+                    pending -= _registers(ops2[0])
+                if not pending:
+                    break
+    return waited
+
+
 def report(case: str, launch: Launch, capability: int = 90) -> KernelReport:
     """Compile ``launch`` and read its costs (see the module docstring)."""
     compiled = compile_launch(launch, capability)
@@ -182,9 +249,10 @@ def report(case: str, launch: Launch, capability: int = 90) -> KernelReport:
         path = os.path.join(tmp, "k.ptx")
         with open(path, "w") as f:
             f.write(ptx)
-        out = subprocess.run([_ptxas(), "-v", f"--gpu-name={arch}", path, "-o",
-                              os.path.join(tmp, "k.cubin")], capture_output=True, text=True,
-                             check=True)
+        cubin = os.path.join(tmp, "k.cubin")
+        out = subprocess.run([_ptxas(), "-v", f"--gpu-name={arch}", path, "-o", cubin],
+                             capture_output=True, text=True, check=True)
+        waited = loop_loads_waited(sass_instructions(cubin))
     info = out.stderr + out.stdout
     regs = int(_INFO.search(info).group(1))
     stack, spill_st, spill_ld = (int(x) for x in _SPILL.search(info).groups())
@@ -200,6 +268,7 @@ def report(case: str, launch: Launch, capability: int = 90) -> KernelReport:
                         loop_barriers=sum(1 for x in loop if _BARRIER.search(x)),
                         global_loads=len(_LOAD.findall(ptx)),
                         loop_loads=sum(1 for x in loop if _LOAD.search(x)),
+                        loop_loads_waited=waited,
                         approx_exp=len(re.findall(r"\bex2\.approx", ptx)))
 
 

@@ -50,8 +50,11 @@ def test_no_register_spills(reports):
 def test_volume_render_loops_have_no_barrier_and_prefetch(reports):
     """Each pixel's channels stay in its thread: no barrier (nor shared-memory round trip)
     inside the plane loops, only the per-program reductions after them. The loop body
-    holds PF planes, each with its own loads (forward: field, t and K values; backward
-    with a values gradient: field, t and K values): PF x (K + 2) loads in the loop."""
+    holds PF planes, each with its own loads (forward: field, t[d], t[d + 1] and K values;
+    backward with a values gradient: the same): PF x (K + 3) loads in the loop. In float32
+    (the training dtype) none of them is read in the iteration that issues it, so the
+    warp never waits for a load it just issued (a register move at the loop's end, to
+    rotate the ring, would wait: the refill comes after the slot's last use for that)."""
     from mononerd.ops.triton import volume_render as tv
 
     for (case, kernel), r in reports.items():
@@ -61,7 +64,9 @@ def test_volume_render_loops_have_no_barrier_and_prefetch(reports):
         dtype = torch.float64 if "f64" in case else torch.float32
         K = 3
         pf = tv._prefetch(K + 1, dtype)
-        assert pf > 1 and r["loop_loads"] == pf * (K + 2), (case, kernel, r["loop_loads"], pf)
+        assert pf > 1 and r["loop_loads"] == pf * (K + 3), (case, kernel, r["loop_loads"], pf)
+        if dtype == torch.float32:
+            assert r["loop_loads_waited"] == 0, (case, kernel, r["loop_loads_waited"])
 
 
 def test_frustum_gather_is_compiled_once_for_any_channel_count(reports):

@@ -10,10 +10,14 @@ memory round trip.
 Prefetch: a ray is a chain of dependent steps, so a thread that loaded one plane at a
 time would keep one plane's loads in flight and wait a memory latency per plane. The
 loop body is unrolled over PF planes, each with its own slot of a register ring: slot j
-is consumed by plane d + j and refilled at once with plane d + j + PF, so PF planes'
-loads (PF x (K + 1) per thread in the forward) are in flight while a plane computes,
-with no register moves between slots (a move would wait for its load). PF is chosen per
-call to keep about ``IN_FLIGHT_BYTES`` of loads in flight per thread (:func:`_prefetch`).
+is consumed by plane d + j and refilled with plane d + j + PF right after the plane's
+last use of it, so PF planes' loads (PF x (K + 3) per thread in the forward: field, t[d],
+t[d + 1], K values) are in flight while a plane computes. The refill goes into the
+registers the slot held: refilled before the slot's last use, both would be live and
+the compiler would rotate them with register moves at the loop's end, each of which
+waits for its load (``mononerd.benchmarks.triton_compile`` counts such waits). PF is
+chosen per call to keep about ``IN_FLIGHT_BYTES`` of loads in flight per thread
+(:func:`_prefetch`).
 
 D is a runtime argument (one compiled kernel serves every plane count); the plane loops
 are ``while`` loops because Triton's CPU interpreter, which the tests use, cannot take a
@@ -115,12 +119,13 @@ def _store_channels(ptr, v, b, d, offs, m, D, HW, K: tl.constexpr):
 
 @triton.jit
 def _fwd_slot(values_ptr, field_ptr, t_ptr, b, d, offs, mask, D, HW, K: tl.constexpr):
-    """What the forward reads for plane d: (field, values tuple, t[d + 1]); zeros for a
-    plane past D."""
+    """What the forward reads for plane d: (field, values tuple, t[d], t[d + 1]); zeros
+    for a plane past D."""
     m = mask & (d < D)
     f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=m, other=0.0)
+    t0 = tl.load(t_ptr + b * (D + 1) + d, mask=d < D, other=0.0)
     t1 = tl.load(t_ptr + b * (D + 1) + d + 1, mask=d < D, other=0.0)
-    return f, _load_channels(values_ptr, b, d, offs, m, D, HW, K), t1
+    return f, _load_channels(values_ptr, b, d, offs, m, D, HW, K), t0, t1
 
 
 @triton.jit
@@ -143,7 +148,6 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     pst_lo = tl.zeros([BLOCK], dt)
     kst = tl.full([BLOCK], 0, tl.int32) + D
     neg = tl.zeros([BLOCK], tl.int32)  # a negative density (invalid input) was seen
-    t0 = tl.load(t_ptr + b * (D + 1))
     ring = ()
     for j in tl.static_range(PF):
         ring = ring + (_fwd_slot(values_ptr, field_ptr, t_ptr, b, j, offs, mask, D, HW, K),)
@@ -151,9 +155,7 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     while d0 < D:
         for j in tl.static_range(PF):
             d = d0 + j
-            f, v, t1 = ring[j]
-            ring = ring[:j] + (_fwd_slot(values_ptr, field_ptr, t_ptr, b, d + PF, offs, mask,
-                                         D, HW, K),) + ring[j + 1:]
+            f, v, t0, t1 = ring[j]
             if SDF:
                 sigma, _ = _laplace(f, inv_beta)
             else:
@@ -182,7 +184,10 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
             Pc += err
             P = Pn
             trans = trans * E
-            t0 = t1
+            # refilled after the plane's last use of the slot: the load can then go to the
+            # registers the slot held (no move at the loop's end, which would wait for it)
+            ring = ring[:j] + (_fwd_slot(values_ptr, field_ptr, t_ptr, b, d + PF, offs, mask,
+                                         D, HW, K),) + ring[j + 1:]
         d0 += PF
     bgd = tl.load(bgd_ptr + b)
     tl.store(out_d_ptr + b * HW + offs, dep + (1.0 - opac) * bgd, mask=mask)
@@ -200,16 +205,18 @@ def _vr_fwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
 @triton.jit
 def _bwd_slot(values_ptr, field_ptr, t_ptr, gw_ptr, b, d, offs, mask, D, HW,
               K: tl.constexpr, HAS_GW: tl.constexpr):
-    """What the backward reads for plane d: (field, t[d], dL/dw, values tuple); zeros for
-    a plane before 0. The values are read only when K > 0 (there is a values gradient)."""
+    """What the backward reads for plane d: (field, t[d], t[d + 1], dL/dw, values tuple);
+    zeros for a plane before 0. The values are read only when K > 0 (there is a values
+    gradient)."""
     m = mask & (d >= 0)
     f = tl.load(field_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=m, other=0.0)
     t0 = tl.load(t_ptr + b * (D + 1) + d, mask=d >= 0, other=0.0)
+    t1 = tl.load(t_ptr + b * (D + 1) + d + 1, mask=d >= 0, other=0.0)
     if HAS_GW:
         gw = tl.load(gw_ptr + _plane(b, 0, 1, d, D, HW) + offs, mask=m, other=0.0)
     else:
         gw = f
-    return f, t0, gw, _load_channels(values_ptr, b, d, offs, m, D, HW, K)
+    return f, t0, t1, gw, _load_channels(values_ptr, b, d, offs, m, D, HW, K)
 
 
 @triton.jit
@@ -255,7 +262,6 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     t_next = tl.where(kst == D, tl.exp(-run) * (1.0 - run_lo), behind)  # T_D
     g_beta = tl.zeros([BLOCK], tl.float64)
     inv_beta64 = 1.0 / tl.load(beta_ptr).to(tl.float64)  # beta is exact in float64
-    t1 = tl.load(t_ptr + b * (D + 1) + D)
     ring = ()
     for j in tl.static_range(PF):
         ring = ring + (_bwd_slot(values_ptr, field_ptr, t_ptr, gw_ptr, b, D - 1 - j, offs,
@@ -264,9 +270,7 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
     while i0 < D:
         for j in tl.static_range(PF):
             d = D - 1 - (i0 + j)
-            f, t0, gw, v = ring[j]
-            ring = ring[:j] + (_bwd_slot(values_ptr, field_ptr, t_ptr, gw_ptr, b, d - PF,
-                                         offs, mask, D, HW, K, HAS_GW),) + ring[j + 1:]
+            f, t0, t1, gw, v = ring[j]
             e = g_ot + g_d64 * (0.5 * (t0 + t1)).to(tl.float64)
             if HAS_GW:
                 e += gw.to(tl.float64)
@@ -307,7 +311,8 @@ def _vr_bwd_kernel(values_ptr, field_ptr, beta_ptr, t_ptr, rn_ptr, bgv_ptr, bgd_
                 for c in tl.static_range(K):
                     gvo = gvo + (g_v[c] * coef,)
                 _store_channels(grad_v_ptr, gvo, b, d, offs, mask & (d >= 0), D, HW, K)
-            t1 = t0
+            ring = ring[:j] + (_bwd_slot(values_ptr, field_ptr, t_ptr, gw_ptr, b, d - PF,
+                                         offs, mask, D, HW, K, HAS_GW),) + ring[j + 1:]
         i0 += PF
     nprog = tl.num_programs(0)
     tl.store(grad_beta_ptr + b * nprog + pid, tl.sum(tl.where(mask, g_beta, 0.0), axis=0))
