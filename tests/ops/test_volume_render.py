@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from op_testing import FUSED_BACKENDS, TRITON_OK, device_for, rel_err
+from op_testing import FUSED_BACKENDS, TRITON_OK, bounds_checked_interpreter, device_for, rel_err
 
 from mononerd import _C
 from mononerd.ops import volume_render
@@ -205,7 +205,31 @@ def test_triton_prefetch_ring(K, pf, D):
                      device=device_for("triton"))
     if K == 0:
         case["values"] = None
+    # (tests/ops/conftest.py bounds-checks the interpreter: the refills past the ends of
+    # the ray are masked)
     assert_parity(case, "triton", ref_dtype=torch.float64, beta_tol=1e-4)
+
+
+@pytest.mark.skipif(not TRITON_OK or torch.cuda.is_available(), reason="interpreter only")
+def test_the_interpreters_bounds_check_finds_an_access_past_the_end():
+    """The check of tests/ops/conftest.py: a masked copy passes, the same copy unmasked
+    (6 loads past a view of 10 elements, inside its 20-element allocation) fails."""
+    import triton
+    import triton.language as tl
+
+    @triton.jit
+    def copy16(x_ptr, y_ptr, n, MASKED: tl.constexpr):
+        offs = tl.arange(0, 16)
+        m = offs < n if MASKED else offs < 16
+        tl.store(y_ptr + offs, tl.load(x_ptr + offs, mask=m, other=0.0), mask=m)
+
+    x, y = torch.arange(20.0)[:10], torch.zeros(16)
+    with bounds_checked_interpreter():
+        copy16[(1,)](x, y, 10, MASKED=True)
+    assert y[:10].tolist() == x.tolist()
+    with pytest.raises(AssertionError, match="copy16: load of 6 element"):
+        with bounds_checked_interpreter():
+            copy16[(1,)](x, y, 10, MASKED=False)
 
 
 # ----------------------------------------------------------------------------- edge cases
