@@ -740,7 +740,8 @@ def _tiny_case(dtype, seed=0):
 @pytest.mark.parametrize("wrt", ["both", "density"])
 def test_inplace_on_the_output(backend, dtype, wrt):
     """out.relu_() after the op (an in-place activation) gives the gradients of
-    torch.relu(out): the backward does not read the forward output."""
+    torch.relu(out): the backward does not read the forward output (bitwise, except on
+    a GPU, where the Triton backward's atomics add in any order)."""
     f, d, proj, grid = _tiny_case(dtype)
     dev = device_for(backend)
 
@@ -754,7 +755,10 @@ def test_inplace_on_the_output(backend, dtype, wrt):
         return torch.autograd.grad((out * out).sum(), [x for x in (fl, dl) if x.requires_grad])
 
     for a, b in zip(grads(True), grads(False)):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+        if backend == "triton" and dev.type == "cuda":  # atomic adds, in any order
+            assert rel(a, b) <= 1e-6
+        else:
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
 def _sech2(x: float) -> float:

@@ -964,8 +964,9 @@ def test_triton_offsets_are_int64_past_2_31():
     probe program per batch item)."""
     B, K, D, HW = 38, 32, 72, 80 * 312
     assert B * K * D * HW > 2**31
-    rn = torch.zeros(B * HW)  # _pixel_block reads the ray norms of BLOCK pixels per item
-    out = torch.zeros(B, dtype=torch.int64)
-    _offset_probe[(1, B)](rn, torch.ones(()), out, HW, K, D, BLOCK=16)
+    dev = device_for("triton")
+    rn = torch.zeros(B * HW, device=dev)  # _pixel_block reads BLOCK ray norms per item
+    out = torch.zeros(B, dtype=torch.int64, device=dev)
+    _offset_probe[(1, B)](rn, torch.ones((), device=dev), out, HW, K, D, BLOCK=16)
     want = [((b * K + K - 1) * D + D - 1) * HW + HW - 1 for b in range(B)]
     assert out.tolist() == want
