@@ -113,6 +113,7 @@ def _render_rows(B: int, copy_bps: float, device) -> list[GpuRow]:
     inp = {k: v.to(device) for k, v in make_inputs(**size).items()}
     r = _validate(inp["values"], inp["t"], inp["ray_norm"], inp["sdf"], inp["beta"], None,
                   None, None, "triton")
+    r = r._replace(bg_depth=r.bg_depth.contiguous())  # t[:, D], as volume_render passes it
     cutoff = _CUTOFF[r.field.dtype]
 
     def forward():

@@ -193,9 +193,13 @@ def default_cam_from_grid(dtype: torch.dtype = torch.float32,
                           device: Optional[torch.device] = None) -> Tensor:
     """The pseudo-LiDAR convention (x forward, y left, z up) as a [4, 4] transform:
     x_cam = -y, y_cam = -z, z_cam = x."""
-    m = torch.zeros((4, 4), dtype=dtype, device=device)  # filled on the device: no upload
-    m[0, 1] = m[1, 2] = -1.0
-    m[2, 0] = m[3, 3] = 1.0
+    m = torch.zeros((4, 4), dtype=dtype, device=device)
+    # fill_ with a Python number is a kernel on the device; ``m[0, 1] = -1.0`` would copy a
+    # CPU scalar into a CUDA element (an upload and a host sync, refused in a CUDA graph)
+    m[0, 1].fill_(-1.0)
+    m[1, 2].fill_(-1.0)
+    m[2, 0].fill_(1.0)
+    m[3, 3].fill_(1.0)
     return m
 
 
@@ -437,7 +441,7 @@ def _compose(proj: Tensor, cam_from_grid: Optional[Tensor]) -> Tensor:
     B = P.shape[0]
     if cam_from_grid is None:
         depth_row = P.new_zeros((B, 1, 4))
-        depth_row[:, :, 2] = 1.0
+        depth_row[:, :, 2].fill_(1.0)  # on the device (see default_cam_from_grid)
         return torch.cat([P, depth_row], dim=1).contiguous()
     M = cam_from_grid.detach().to(torch.float64).expand(B, 4, 4)
     top = P[:, :, :3] @ M[:, :3, :]

@@ -82,7 +82,7 @@ def test_a_training_step_of_the_fused_ops_is_captured_in_a_cuda_graph():
     with torch.cuda.graph(graph):
         captured = _step(static, "triton")
     fresh = _inputs(dev, seed=1)
-    for k in ("features", "density", "values", "sdf"):
+    for k in static:  # every input (the seed changes ray_norm too)
         static[k].copy_(fresh[k])
     graph.replay()
     torch.cuda.synchronize()

@@ -606,9 +606,11 @@ def test_smallest_beta_is_finite_and_accurate(backend, dtype):
 @pytest.mark.parametrize("dtype, beta", [
     (torch.float32, 1e-39), (torch.float32, 5e-19), (torch.float32, 1e-30),
     (torch.float64, 1e-310), (torch.float64, 5e-151), (torch.float64, 0.0)])
-def test_too_small_beta_is_rejected(backend, dtype, beta):
+def test_too_small_beta_is_rejected(backend, dtype, beta, monkeypatch):
     """Subnormal beta gave NaN depth on cpp and triton (their DAZ mode reads it as 0),
-    and a beta below BETA_MIN NaN gradients on triton: rejected on every backend."""
+    and a beta below BETA_MIN NaN gradients on triton: rejected on every backend (on a
+    GPU with the value checks asked for)."""
+    monkeypatch.setenv("MONONERD_CHECK_VALUES", "1")
     case = make_case(B=1, K=2, D=3, H=1, W=2, dtype=dtype, device=device_for(backend))
     with pytest.raises(ValueError, match=r"beta must be >= 1e-(18|150)"):
         volume_render(case["values"], case["t"], case["ray_norm"], sdf=case["sdf"],
@@ -617,8 +619,9 @@ def test_too_small_beta_is_rejected(backend, dtype, beta):
 
 
 @pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
-def test_beta_is_checked_after_the_cast(backend):
+def test_beta_is_checked_after_the_cast(backend, monkeypatch):
     """A float64 beta of 1e-300 is > 0 but rounds to 0 for float32 sdf: rejected."""
+    monkeypatch.setenv("MONONERD_CHECK_VALUES", "1")  # on a GPU too
     case = make_case(B=1, K=2, D=3, H=1, W=2, device=device_for(backend))
     with pytest.raises(ValueError, match=r"beta must be >= 1e-18 in torch.float32.*got 0"):
         volume_render(case["values"], case["t"], case["ray_norm"], sdf=case["sdf"],
@@ -789,6 +792,9 @@ def _call(**overrides):
 @pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter on bad inputs
 def test_bad_input(overrides, exc, match, backend):
+    if backend == "triton" and torch.cuda.is_available() and "density must be" in match:
+        pytest.skip("the kernel checks the density: CUDA tensors, in "
+                    "test_negative_density_is_rejected")
     with pytest.raises(exc, match=match):
         _call(**{"backend": backend, **overrides})
 
@@ -796,9 +802,11 @@ def test_bad_input(overrides, exc, match, backend):
 @pytest.mark.parametrize("backend", ["torch", *FUSED_BACKENDS])
 @pytest.mark.parametrize("where", ["first", "behind_opaque"])
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the interpreter on bad inputs
-def test_negative_density_is_rejected(backend, where):
+def test_negative_density_is_rejected(backend, where, monkeypatch):
     """The fused kernels check the density as they read it, also in the planes they skip
-    once every ray of a pixel group is opaque (cpp); the torch backend checks it apart."""
+    once every ray of a pixel group is opaque (cpp); the torch backend checks it apart.
+    (On a GPU the check, a host sync, runs when asked for.)"""
+    monkeypatch.setenv("MONONERD_CHECK_VALUES", "1")
     dev = device_for(backend)
     case = make_case(B=1, K=2, D=20, H=2, W=20, device=dev)
     density = torch.full_like(case["sdf"], 1e30 if where == "behind_opaque" else 0.5)
