@@ -1,7 +1,7 @@
 """The timed GPU targets of the Triton kernels, on a CUDA device.
 
     python -m mononerd.benchmarks.gpu           # KITTI sizes, B = 1 and 4
-    python -m mononerd.benchmarks.gpu --json    # one JSON list instead of lines
+    python -m mononerd.benchmarks.gpu --json    # one JSON object instead of lines
 
 Times are medians of ``triton.testing.do_bench`` (CUDA events; it flushes the L2 cache
 before every run, so inputs that fit in L2, 30 MB at B = 1, are read from HBM as in a

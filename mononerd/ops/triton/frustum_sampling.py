@@ -3,9 +3,10 @@
 
 One program handles BLOCK items (voxels of the grid, or points) of one batch item:
 it projects them (float64 coordinates, as the C++ kernel), builds the 8 trilinear
-corners, and gathers all C channels in blocks of BC, in a runtime loop (one compiled
-copy of the 8-corner gather serves any C). Any input strides work (they
-are passed explicitly), so default and channels-last-3d tensors need no copy.
+corners, and gathers all C channels in blocks of BC, in a ``tl.range`` loop that Triton
+does not unroll (one copy of the 8-corner gather in the PTX, whatever the number of
+blocks). Any input strides work (they are passed explicitly), so default and
+channels-last-3d tensors need no copy.
 The backward scatters with atomic adds (fast on a GPU, not bitwise reproducible;
 the CPU backend is the deterministic one). Runs on CUDA tensors, or on CPU tensors
 under ``TRITON_INTERPRET=1``.
