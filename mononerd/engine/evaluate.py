@@ -12,6 +12,9 @@ Files written in ``OUT``: ``data/<id>.txt``; ``metrics.json``: exactly the
 "Car@loose": ...}``); ``summary.json``: ``{"kitti": <that layout>, "depth_mae":
 m, "frames": n, "split": ..., "checkpoint": ...}`` (``depth_mae`` is kept out of
 ``metrics.json`` so that file stays readable by everything that reads eval-kitti's).
+On a split converted by ``mononerd convert-waymo`` the Waymo AP / APH are added
+(:mod:`mononerd.engine.waymo_eval`): ``metrics.json`` is then ``mononerd eval-waymo
+--json``'s layout and ``summary.json`` has it as ``"waymo"``.
 """
 
 from __future__ import annotations
@@ -123,10 +126,16 @@ def evaluate_model(
         "seconds": time.perf_counter() - t0,
         "out_dir": str(out_dir) if out_dir is not None else None,
     }
+    from mononerd.engine.waymo_eval import waymo_result  # None unless a converted Waymo root
+
+    waymo = waymo_result(cfg, ids, dt_annos, out_dir) if split != "test" else None
+    if waymo is not None:
+        result["waymo"] = waymo
     if out_dir is not None:
-        if kitti is not None:
-            _write_json(out_dir / "metrics.json", kitti)
+        if kitti is not None or waymo is not None:  # metrics.json: Waymo's where there are
+            _write_json(out_dir / "metrics.json", kitti if waymo is None else waymo)
         summary = {k: result[k] for k in ("kitti", "depth_mae", "frames", "split")}
+        summary.update({"waymo": waymo} if waymo is not None else {})
         summary["checkpoint"] = checkpoint
         _write_json(out_dir / "summary.json", summary)
     return result
@@ -221,6 +230,10 @@ def run_cli(args: argparse.Namespace) -> int:
         return 1
     if res["kitti"] is not None:
         sys.stdout.write(format_results(res["kitti"]))
+    if res.get("waymo") is not None:  # a converted Waymo split (mononerd.engine.waymo_eval)
+        from mononerd.engine.waymo_eval import format_waymo
+
+        sys.stdout.write(format_waymo(res["waymo"]))
     if res["depth_mae"] is not None:
         print(f"depth MAE (rendered vs LiDAR, {res['frames']} frames): {res['depth_mae']:.3f} m")
     print(f"detections in {out / 'data'}, metrics in {out / 'metrics.json'}")
