@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("mononerd.benchmarks", "run the benchmarks (kernels, boxes, the detector)"),
     "make-synthetic": ("mononerd.data.synthetic", "write a synthetic KITTI-format dataset"),
     "eval-kitti": ("mononerd.eval.kitti", "official KITTI 3D detection evaluation (AP R40/R11)"),
+    "eval-waymo": ("mononerd.eval.waymo", "official Waymo 3D detection metrics (AP/APH, L1/L2)"),
     "train": ("mononerd.engine.trainer", "train a config (checkpoints, resume, torchrun DDP)"),
     "eval": ("mononerd.engine.evaluate", "evaluate a checkpoint on a split (KITTI APs, depth)"),
     "infer": ("mononerd.engine.infer", "detections and pictures for images or dataset frames"),
