@@ -28,6 +28,7 @@ MODULES = (
     "mononerd.benchmarks.volume_render",
     "mononerd.benchmarks.frustum_sampling",
     "mononerd.benchmarks.eval_kitti",
+    "mononerd.benchmarks.eval_waymo",
     "mononerd.benchmarks.boxes",
     "mononerd.benchmarks.model",
 )

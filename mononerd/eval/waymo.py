@@ -402,42 +402,117 @@ def average_precision(precisions: Sequence[float], recalls: Sequence[float],
 
 
 # ----------------------------------------------------------------------------- core
+_CLASS_INDEX = {name: i for i, name in enumerate(CLASSES)}
+
+
+def _gather(frames: Sequence[Mapping[str, Any]]) -> Optional[dict]:
+    """All frames' lists concatenated and checked in bulk, or None where any check
+    fails (the caller then runs :func:`validate_frame` frame by frame, which names
+    the frame and key)."""
+    lists: dict[str, list] = {k: [] for k in _FRAME_KEYS[1:]}
+    n_gt, n_pred = [], []
+    keys = set(_FRAME_KEYS)
+    for f in frames:
+        if not isinstance(f, Mapping) or not keys.issuperset(f):
+            return None
+        sizes = {}
+        for key in _FRAME_KEYS[1:]:
+            v = f.get(key)
+            if v is None:
+                sizes[key] = None
+                continue
+            if isinstance(v, np.ndarray):
+                v = v.tolist()
+            if not isinstance(v, (list, tuple)):
+                return None
+            sizes[key] = len(v)
+            lists[key].extend(v)
+        ng = sizes["gt_boxes"] or 0
+        npd = sizes["pred_boxes"] or 0
+        for key in ("gt_classes", "gt_num_points"):
+            if (sizes[key] or 0) != ng:
+                return None
+        if sizes["gt_difficulty"] is None:
+            lists["gt_difficulty"].extend([0] * ng)
+        elif sizes["gt_difficulty"] != ng:
+            return None
+        if (sizes["pred_scores"] or 0) != npd or (sizes["pred_classes"] or 0) != npd:
+            return None
+        n_gt.append(ng)
+        n_pred.append(npd)
+    out: dict[str, Any] = {"n_gt": np.asarray(n_gt, dtype=np.int64),
+                           "n_pred": np.asarray(n_pred, dtype=np.int64)}
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            for side in ("gt", "pred"):
+                b = np.asarray(lists[f"{side}_boxes"], dtype=np.float64)
+                b = b.reshape(0, 7) if b.size == 0 else b
+                if b.ndim != 2 or b.shape[1] != 7 or not np.all(np.isfinite(b)):
+                    return None
+                b32 = b.astype(np.float32)
+                if not np.all(np.isfinite(b32)) or np.any(b32[:, 3:6] < 0):
+                    return None
+                out[f"{side}_boxes"] = b32
+                out[f"{side}_classes"] = np.asarray(
+                    [_CLASS_INDEX[c] for c in lists[f"{side}_classes"]], dtype=np.int64)
+            sc = np.asarray(lists["pred_scores"], dtype=np.float64)
+            if sc.ndim != 1 or not np.all(np.isfinite(sc)) or not np.all(
+                    np.isfinite(sc.astype(np.float32))):
+                return None
+            out["pred_scores"] = sc.astype(np.float32)
+            for key in ("gt_num_points", "gt_difficulty"):
+                a = np.asarray(lists[key])
+                if a.size == 0:
+                    a = np.zeros(0, dtype=np.int64)
+                if a.ndim != 1 or a.dtype == np.bool_:
+                    return None
+                if not np.issubdtype(a.dtype, np.integer):
+                    if not np.issubdtype(a.dtype, np.floating) or not np.all(
+                            np.isfinite(a)) or not np.all(a == np.round(a)):
+                        return None
+                out[key] = a.astype(np.int64)
+    except (TypeError, ValueError, KeyError, OverflowError):
+        return None
+    if np.any(out["gt_num_points"] < 0) or np.any(
+            (out["gt_difficulty"] < 0) | (out["gt_difficulty"] > 2)):
+        return None
+    return out
+
+
 class _Flat:
     """All frames' objects as flat arrays (GT with points <= 0 removed), frame order."""
 
     def __init__(self, frames: Sequence[Mapping[str, Any]]):
         if isinstance(frames, (str, bytes, Mapping)) or not isinstance(frames, Sequence):
             raise WaymoFormatError("frames: expected a list of frame dicts")
-        norm = [validate_frame(f, i) for i, f in enumerate(frames)]
         seen: dict[str, int] = {}
-        for i, f in enumerate(norm):
-            if f["frame_id"] in seen:
-                raise WaymoFormatError(f"{_where(i, f['frame_id'])}: frame_id: the same as "
-                                       f"frame {seen[f['frame_id']]}")
-            seen[f["frame_id"]] = i
-        self.num_frames = len(norm)
-
-        def cat(key, tail, dtype):
-            parts = [f[key] for f in norm]
-            return (np.concatenate(parts).astype(dtype) if parts
-                    else np.zeros((0,) + tail, dtype=dtype))
-
-        g_frame = np.repeat(np.arange(len(norm)), [f["gt_boxes"].shape[0] for f in norm])
-        g_box = cat("gt_boxes", (7,), np.float32)
-        g_cls = cat("gt_classes", (), np.int64)
-        g_pts = cat("gt_num_points", (), np.int64)
-        g_diff = cat("gt_difficulty", (), np.int64)
+        for i, f in enumerate(frames):
+            fid = str(f.get("frame_id", i)) if isinstance(f, Mapping) else str(i)
+            if fid in seen:
+                raise WaymoFormatError(f"{_where(i, fid)}: frame_id: the same as "
+                                       f"frame {seen[fid]}")
+            seen[fid] = i
+        data = _gather(frames)
+        if data is None:  # something is wrong: find it, frame by frame
+            for i, f in enumerate(frames):
+                validate_frame(f, i)
+            raise WaymoFormatError("frames: inconsistent types across frames "
+                                   "(each frame is valid on its own)")
+        self.num_frames = len(frames)
+        g_frame = np.repeat(np.arange(self.num_frames), data["n_gt"])
+        g_box = data["gt_boxes"]
+        g_pts = data["gt_num_points"]
         keep = g_pts > 0
         self.g_frame = g_frame[keep]
         self.g_box = g_box[keep].astype(np.float64)
-        self.g_cls = g_cls[keep]
-        self.g_level = gt_difficulty_levels(g_pts[keep], g_diff[keep])
+        self.g_cls = data["gt_classes"][keep]
+        self.g_level = gt_difficulty_levels(g_pts[keep], data["gt_difficulty"][keep])
         self.g_bucket = range_buckets(g_box[keep])
-        self.p_frame = np.repeat(np.arange(len(norm)), [f["pred_boxes"].shape[0] for f in norm])
-        p_box = cat("pred_boxes", (7,), np.float32)
+        self.p_frame = np.repeat(np.arange(self.num_frames), data["n_pred"])
+        p_box = data["pred_boxes"]
         self.p_box = p_box.astype(np.float64)
-        self.p_cls = cat("pred_classes", (), np.int64)
-        self.p_score = cat("pred_scores", (), np.float32)
+        self.p_cls = data["pred_classes"]
+        self.p_score = data["pred_scores"]
         # prediction p takes part at cutoff i iff score >= cutoff[i] iff i < p_k
         self.p_k = np.searchsorted(SCORE_CUTOFFS, self.p_score, side="right").astype(np.int64)
         self.p_bucket = range_buckets(p_box)
@@ -529,25 +604,49 @@ def _match_records(n_p: int, n_g: int, p_k: np.ndarray, ep: np.ndarray, eg: np.n
         bp, bg = e_p[o][first], e_g[o][first]
         rec.append((bp, bg, np.zeros_like(bp), p_k[bp]))
     rows_p, rows_g, rows_lo, rows_hi = [], [], [], []
-    for ci in np.flatnonzero(~single_pred):
-        s = slice(starts[ci], starts[ci] + sizes[ci])
-        cp, cg, cw = ep[s], eg[s], ew[s]
-        up, ip = np.unique(cp, return_inverse=True)
-        ug, ig = np.unique(cg, return_inverse=True)
-        w = np.zeros((up.size, ug.size), dtype=np.int64)
-        w[ip, ig] = cw
-        ks = p_k[up]
-        levels = np.unique(ks[ks > 0])[::-1]  # distinct entry points, high to low
+    ep_l, eg_l, ew_l, k_l = ep.tolist(), eg.tolist(), ew.tolist(), p_k[ep].tolist()
+    for ci in np.flatnonzero(~single_pred).tolist():
+        s, e = int(starts[ci]), int(starts[ci] + sizes[ci])
+        cp, cg, cw, ck = ep_l[s:e], eg_l[s:e], ew_l[s:e], k_l[s:e]
+        if all(g == cg[0] for g in cg):
+            # one GT: at each cutoff, the best present prediction takes it
+            best_w, best_p, hi = 0, -1, 0
+            for k, w, p in sorted(zip(ck, cw, cp), key=lambda t: (-t[0], t[2])):
+                if k <= 0:
+                    break
+                if k != hi and best_p >= 0:  # the set changes below cutoff hi
+                    rows_p.append(best_p)
+                    rows_g.append(cg[0])
+                    rows_lo.append(k)
+                    rows_hi.append(hi)
+                if k != hi:
+                    hi = k
+                if w > best_w:
+                    best_w, best_p = w, p
+            if best_p >= 0:
+                rows_p.append(best_p)
+                rows_g.append(cg[0])
+                rows_lo.append(0)
+                rows_hi.append(hi)
+            continue
+        up = sorted(set(cp))
+        ug = sorted(set(cg))
+        pi_ = {p: i for i, p in enumerate(up)}
+        gi_ = {g: i for i, g in enumerate(ug)}
+        w = np.zeros((len(up), len(ug)), dtype=np.int64)
+        w[[pi_[p] for p in cp], [gi_[g] for g in cg]] = cw
+        ks = np.asarray(p_k[up])
+        levels = sorted({k for k in ks.tolist() if k > 0}, reverse=True)  # entry points
         for j, kj in enumerate(levels):
-            lo = int(levels[j + 1]) if j + 1 < levels.size else 0
+            lo = levels[j + 1] if j + 1 < len(levels) else 0
             present = np.flatnonzero(ks >= kj)
             r, c = linear_sum_assignment(w[present], maximize=True)
-            good = w[present[r], c] > 0
-            for a, b in zip(present[r[good]], c[good]):
-                rows_p.append(up[a])
-                rows_g.append(ug[b])
-                rows_lo.append(lo)
-                rows_hi.append(int(kj))
+            for a, b in zip(present[r].tolist(), c.tolist()):
+                if w[a, b] > 0:
+                    rows_p.append(up[a])
+                    rows_g.append(ug[b])
+                    rows_lo.append(lo)
+                    rows_hi.append(kj)
     if rows_p:
         rec.append((np.asarray(rows_p), np.asarray(rows_g), np.asarray(rows_lo),
                     np.asarray(rows_hi)))
