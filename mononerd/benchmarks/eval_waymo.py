@@ -281,10 +281,9 @@ def rows(quick: bool = False) -> list[Row]:
         note = "official op: waymo_open_dataset not installed here"
     else:
         vals["official op"] = r["official_seconds"]
-        vals["speed-up"] = r["official_seconds"] / r["seconds"]
-        note = (f"speed-up {r['official_seconds'] / r['seconds']:.1f}x; "
-                f"max |ours - op| {r['max_difference']:.2g}")
-    note += "; 3 classes, Vehicle at IoU 0.7 and 0.5, L1/L2, overall + 3 ranges"
+        note = (f"ours {r['official_seconds'] / r['seconds']:.1f}x faster than the op; "
+                f"largest AP/APH difference {r['max_difference']:.2g}")
+    note += "; 3 classes (Vehicle at IoU 0.7 and 0.5) x L1/L2 x overall + 3 ranges"
     return [Row("eval_waymo", case, "evaluate", vals, "s", note)]
 
 

@@ -519,7 +519,7 @@ class _Flat:
 
 
 def _same_frame_pairs(p_frame: np.ndarray, g_frame: np.ndarray, num_frames: int,
-                      chunk: int = 1 << 22):
+                      chunk: int = 1 << 20):
     """Yield ``(p_idx, g_idx)`` chunks of all pairs in the same frame (inputs sorted)."""
     g_count = np.bincount(g_frame, minlength=num_frames)
     g_start = np.concatenate([[0], np.cumsum(g_count)[:-1]])
