@@ -313,6 +313,8 @@ def test_make_frame_and_validate_frame_round_trip():
     assert v["gt_boxes"].dtype == np.float32 and v["gt_boxes"].shape == (1, 7)
     assert v["gt_classes"].tolist() == [2] and v["pred_scores"].dtype == np.float32
     assert W.make_frame("empty") == {"frame_id": "empty"}
+    as_arrays = {k: (np.asarray(v) if isinstance(v, list) else v) for k, v in f.items()}
+    assert max_difference(W.evaluate([as_arrays]), W.evaluate([f])) == 0.0
     assert _ap(W.evaluate([f]), "Cyclist", "iou_0.5")[0] == pytest.approx(1.0, abs=1e-6)
 
 
