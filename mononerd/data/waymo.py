@@ -401,10 +401,16 @@ def _records(path: Path, tf, start_where):
             yield index, rec.numpy()
             index += 1
     except tf.errors.DataLossError as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise WaymoConversionError(
-            f"{start_where(index)}: corrupt or truncated record (CRC or length check "
-            f"failed: {msg})") from None
+        import re
+
+        m = re.search(r"(corrupted|truncated) record at (\d+)", str(exc))
+        if m is None:
+            detail = f"unreadable record ({str(exc).splitlines()[0] if str(exc) else exc!r})"
+        elif m.group(1) == "corrupted":
+            detail = f"corrupt record (CRC check failed) at byte {m.group(2)}"
+        else:
+            detail = f"truncated record at byte {m.group(2)} (the file ends inside it)"
+        raise WaymoConversionError(f"{start_where(index)}: {detail}") from None
 
 
 def _manifest_path(out: Path, path: Path) -> Path:
