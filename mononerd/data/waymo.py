@@ -133,9 +133,10 @@ def require_waymo():
     except ImportError as exc:
         raise ImportError(
             f"converting Waymo segments needs the official waymo-open-dataset package and "
-            f"TensorFlow ({exc}); on Python 3.11: pip install 'mononerd[waymo]' "
-            f"(waymo-open-dataset-tf-2-12-0==1.6.7, TensorFlow 2.13), best in a separate "
-            f"virtual environment") from None
+            f"TensorFlow ({exc}); on Python 3.11, in a separate virtual environment with "
+            f"torch: pip install waymo-open-dataset-tf-2-12-0==1.6.7 (the mononerd[waymo] "
+            f"extra; TensorFlow 2.13, numpy 1.23.5), then pip install 'typing-extensions>=4.10'"
+            f" (the README's 'Waymo Open Dataset' section has the steps)") from None
     return tf, dataset_pb2, frame_utils
 
 

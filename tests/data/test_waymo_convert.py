@@ -86,7 +86,7 @@ def test_missing_package_gives_a_clear_message(tmp_path, monkeypatch, capsys):
     assert main(["convert-waymo", str(seg), "--out", str(tmp_path / "o"), "--split", "val",
                  "--quiet"]) == 1  # fmt: skip
     err = capsys.readouterr().err
-    assert "waymo-open-dataset" in err and "pip install 'mononerd[waymo]'" in err
+    assert "waymo-open-dataset" in err and "pip install waymo-open-dataset-tf-2-12-0" in err
 
 
 # --------------------------------------------------------------------------- with the package
