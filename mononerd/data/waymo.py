@@ -54,10 +54,11 @@ The paper's protocol (CaDDN's Waymo setting)
 - Sampling: every ``N``-th record of each segment (``--every``; records 0, N, 2N, ...).
   Default 3 for ``train`` and 1 for ``val``. CaDDN released no Waymo camera config
   (its docs/GETTING_STARTED.md: "only provide a CaDDN configuration for the KITTI
-  dataset"); its paper's sampled training set of 51,564 frames is about a third of the
-  158,081 frames of the 798 training segments (every 3rd gives 52,694), while the LiDAR
-  ``SAMPLED_INTERVAL: train: 5`` of its ``tools/cfgs/dataset_configs/waymo_dataset.yaml``
-  (OpenPCDet's) would give 31,617. Validation: all frames of the 202 segments.
+  dataset"); the sampled training set of 51,564 frames (MonoNeRD's paper, after CaDDN)
+  is about a third of the 158,081 frames of the 798 training segments (a third:
+  52,694), while the LiDAR ``SAMPLED_INTERVAL: train: 5`` of CaDDN's
+  ``tools/cfgs/dataset_configs/waymo_dataset.yaml`` (OpenPCDet's) would give 31,617.
+  Validation: all frames of the 202 segments.
 
 Sidecar (``training/waymo/ID.json``): ``{"frame_id", "segment" (context name), "file",
 "record" (index in the file), "timestamp_micros", "split", "image_shape" [H, W],
