@@ -72,7 +72,8 @@ def _camera_from_vehicle_kitti(fr: SyntheticFrame, V: np.ndarray) -> tuple[np.nd
     return K, C @ fr.calib.velo_to_rect() @ np.linalg.inv(V)
 
 
-def _matrix(pb, cls, array: np.ndarray):
+def _matrix(cls, array: np.ndarray) -> bytes:
+    """A zlib-compressed ``MatrixFloat`` / ``MatrixInt32`` of ``array`` (its shape kept)."""
     m = cls()
     m.shape.dims.extend(array.shape)
     m.data.extend(array.ravel().tolist())
@@ -103,7 +104,8 @@ def _range_image(points_velo: np.ndarray, n_az: int) -> tuple[np.ndarray, np.nda
     row = np.argmin(np.abs(el[:, None] - _BEAMS[None, :]), axis=1)
     flat = row * n_az + col
     if np.unique(flat).size != flat.size:
-        raise AssertionError("two LiDAR points on one range-image pixel")  # a generator change
+        raise RuntimeError("two synthetic LiDAR points fall on one range-image pixel: the "
+                           "generator's scan no longer has one return per ray")
     ri = np.zeros((len(_BEAMS), n_az, 4), dtype=np.float32)
     ri[..., 0] = -1.0
     ri[..., 3] = -1.0
@@ -165,9 +167,9 @@ def _frame_proto(fr: SyntheticFrame, index: int, name: str, config: SyntheticCon
     pix_pose[..., 3:] = pose[:3, 3]  # roll, pitch, yaw 0; the frame's translation
     laser = frame.lasers.add()
     laser.name = dataset_pb2.LaserName.TOP
-    laser.ri_return1.range_image_compressed = _matrix(None, dataset_pb2.MatrixFloat, ri)
-    laser.ri_return1.camera_projection_compressed = _matrix(None, dataset_pb2.MatrixInt32, cp)
-    laser.ri_return1.range_image_pose_compressed = _matrix(None, dataset_pb2.MatrixFloat,
+    laser.ri_return1.range_image_compressed = _matrix(dataset_pb2.MatrixFloat, ri)
+    laser.ri_return1.camera_projection_compressed = _matrix(dataset_pb2.MatrixInt32, cp)
+    laser.ri_return1.range_image_pose_compressed = _matrix(dataset_pb2.MatrixFloat,
                                                            pix_pose)
 
     T_rect_from_veh = fr.calib.velo_to_rect() @ np.linalg.inv(V)
