@@ -232,14 +232,13 @@ def read_sidecar(root: str | os.PathLike, fid: str) -> dict:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    """``data`` written to a temporary name next to ``path``, then renamed onto it."""
+    _atomic_via(path, lambda tmp: tmp.write_bytes(data))
 
 
 def _atomic_via(path: Path, write) -> None:
-    """``write(tmp_path)`` then rename onto ``path``."""
+    """``write(tmp_path)`` then rename onto ``path``; the temporary file is removed when
+    ``write`` fails or is interrupted."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         write(tmp)
