@@ -59,9 +59,11 @@ The rules, in order:
    recall-0 point takes the precision of the point before it; trapezoid rule.
    APH is the same with P_H.
 
-Ties in the assignment (equal total weight, e.g. identical duplicate boxes) are
-broken by ``scipy.optimize.linear_sum_assignment``, which may differ from the
-op's choice; only exact ties can be affected. Scores are used as given (no
+Ties in the assignment (equal weights, e.g. identical duplicate boxes): where
+one GT is contested, the first-listed prediction of the best weight takes it,
+and where one prediction is, the first-listed GT (the op's choices in probes);
+in larger components ties are broken by ``scipy.optimize.linear_sum_assignment``,
+which may differ from the op's choice. Scores are used as given (no
 sigmoid; OpenPCDet applies one outside the op when a score is > 1).
 """
 
@@ -599,7 +601,7 @@ def _match_records(n_p: int, n_g: int, p_k: np.ndarray, ep: np.ndarray, eg: np.n
     sp = np.repeat(single_pred, sizes)
     if np.any(sp):
         e_p, e_g, e_w, e_c = ep[sp], eg[sp], ew[sp], comp[sp]
-        o = np.lexsort((-e_w, e_c))  # best weight first (ties: the op's order is unknown)
+        o = np.lexsort((-e_w, e_c))  # best weight first; of equal ones the first GT (the op's)
         first = np.r_[True, e_c[o][1:] != e_c[o][:-1]]
         bp, bg = e_p[o][first], e_g[o][first]
         rec.append((bp, bg, np.zeros_like(bp), p_k[bp]))
@@ -609,7 +611,8 @@ def _match_records(n_p: int, n_g: int, p_k: np.ndarray, ep: np.ndarray, eg: np.n
         s, e = int(starts[ci]), int(starts[ci] + sizes[ci])
         cp, cg, cw, ck = ep_l[s:e], eg_l[s:e], ew_l[s:e], k_l[s:e]
         if all(g == cg[0] for g in cg):
-            # one GT: at each cutoff, the best present prediction takes it
+            # one GT: at each cutoff, the best present prediction takes it (of equal
+            # weights, the first listed, as the op's solver does)
             best_w, best_p, hi = 0, -1, 0
             for k, w, p in sorted(zip(ck, cw, cp), key=lambda t: (-t[0], t[2])):
                 if k <= 0:
@@ -621,7 +624,7 @@ def _match_records(n_p: int, n_g: int, p_k: np.ndarray, ep: np.ndarray, eg: np.n
                     rows_hi.append(hi)
                 if k != hi:
                     hi = k
-                if w > best_w:
+                if w > best_w or (w == best_w and p < best_p):
                     best_w, best_p = w, p
             if best_p >= 0:
                 rows_p.append(best_p)

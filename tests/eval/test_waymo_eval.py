@@ -210,6 +210,27 @@ def test_iou_sum_beats_the_number_of_matches():
     assert _ap(res, iou="iou_0.5")[0] == pytest.approx(4 / 9, abs=1e-6)
 
 
+def test_tied_predictions_go_to_the_first_listed_as_in_the_op():
+    # two identical predictions of GT A (one with the heading flipped; scores 0.9 and
+    # 0.5), GT B found at 0.3. AP 0.841667 either way (0.45 x 2/3 + a 0.05 ramp + 0.5);
+    # APH depends on who takes A while both are present: the first listed, whatever its
+    # score (the op: 0.6667 with the good one first, 0.3333 with the flipped one first)
+    a, b = _box(10.0), _box(30.0)
+    good, flip = _box(10.2), _box(10.2, heading=math.pi)
+    gt = [(a, "Vehicle", 50), (b, "Vehicle", 50)]
+    for first, second, aph in (((good, 0.5), (flip, 0.9), 2 / 3),
+                               ((flip, 0.9), (good, 0.5), 1 / 3)):
+        pred = [(first[0], "Vehicle", first[1]), (second[0], "Vehicle", second[1]),
+                (_box(30.1), "Vehicle", 0.3)]
+        res = W.evaluate([_frame(gt=gt, pred=pred)])
+        assert _ap(res) == pytest.approx((0.841667, aph), abs=1e-6)
+    # one prediction, two identical GT (LEVEL_2 first): the first GT is matched, so the
+    # LEVEL_1 GT is missed at LEVEL_1 (the op: L1 AP 0.5)
+    res = W.evaluate([_frame(gt=[(a, "Vehicle", 3), (a, "Vehicle", 50)],
+                             pred=[(good, "Vehicle", 0.5)])])
+    assert _ap(res, level="LEVEL_1")[0] == pytest.approx(0.5, abs=1e-6)
+
+
 # --------------------------------------------------------------------------- ranges
 def test_range_buckets_are_3d_and_half_open():
     boxes = np.array([_box(29.99), _box(29.99, z=1.0), _box(30.0), _box(49.999),
