@@ -45,10 +45,11 @@ The rules, in order:
    the union is <= 1e-6.
 6. *Counts* at level L: TP = matched predictions (whatever the GT's level), FP =
    unmatched predictions, FN = unmatched GT of level <= L. Each TP adds its
-   heading accuracy ``HA = 1 - |wrap(h_pred) - wrap(h_gt)|' / pi`` (the angle
-   difference folded into [0, pi]) to ``sum_ha``. Counts are per frame, and
-   the frames' counts are summed in list order (the op's order of frame ids;
-   ``sum_ha`` is a float32 sum, per frame in prediction order).
+   heading accuracy ``HA = 1 - d / pi`` to ``sum_ha``, with ``d`` the float32
+   difference of the headings wrapped to [-pi, pi), folded into [0, pi]. Counts
+   are per frame; frames are summed in list order (the op sums them by
+   increasing frame id; the list index is the frame id, as in OpenPCDet), and
+   ``sum_ha`` is a float32 sum, per frame in prediction order, then over frames.
 7. *Precision/recall* per cutoff (float32): P = TP / (TP + FP), P_H = sum_ha /
    (TP + FP) (0 for 0 / 0), R = TP / (TP + FN) (0 for 0 / 0); both precisions
    are 1 where R = 0.
@@ -329,7 +330,8 @@ def box_iou_3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The op's 3D IoU of boxes ``[..., 7]`` element-wise (broadcast), as float32.
 
     Inputs are rounded to float32 first. Intersection = rotated BEV intersection
-    area x overlap of the closed z intervals; union = ``l w h + l' w' h' -
+    area (:func:`mononerd.geometry.rect_intersection_paired`, double precision)
+    x overlap of the closed z intervals; union = ``l w h + l' w' h' -
     intersection``; IoU clamped to [0, 1]. 0 when any length, width or height of
     either box is <= 0.01 or >= 1e6, or the union is <= 1e-6.
     """
