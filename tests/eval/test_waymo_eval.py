@@ -118,10 +118,13 @@ def test_iou_special_cases_give_zero():
 
 
 def test_wrong_class_is_an_fp_and_an_fn():
-    box = _box(10.0)
-    res = W.evaluate([_frame(gt=[(box, "Vehicle", 50)], pred=[(box, "Pedestrian", 0.9)])])
+    box, ped = _box(10.0), _box(20.0, l=0.8, w=0.8, h=1.7)
+    # the Vehicle box predicted as a Pedestrian (0.9) above a found Pedestrian (0.5):
+    # Vehicle recall 0; Pedestrian: an FP above the TP -> P 0.5 at R 1, AP 0.5
+    res = W.evaluate([_frame(gt=[(box, "Vehicle", 50), (ped, "Pedestrian", 50)],
+                             pred=[(box, "Pedestrian", 0.9), (ped, "Pedestrian", 0.5)])])
     assert _ap(res) == (0.0, 0.0)
-    assert _ap(res, "Pedestrian", "iou_0.5") == (0.0, 0.0)
+    assert _ap(res, "Pedestrian", "iou_0.5") == pytest.approx((0.5, 0.5), abs=1e-6)
     res = W.evaluate([_frame(gt=[(box, "Vehicle", 50)], pred=[(box, "Vehicle", 0.9)])])
     assert _ap(res) == pytest.approx((1.0, 1.0), abs=1e-6)
 
