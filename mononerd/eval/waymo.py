@@ -565,98 +565,202 @@ def _candidate_ious(P: np.ndarray, G: np.ndarray, p_frame, g_frame, num_frames):
     return np.concatenate(out_p), np.concatenate(out_g), np.concatenate(out_iou)
 
 
-def _match_records(n_p: int, n_g: int, p_k: np.ndarray, ep: np.ndarray, eg: np.ndarray,
-                   ew: np.ndarray):
+def _add_tight(e: list, li: int, ly: list, idx: int, tight: list, tight_parent: list,
+               in_tight: list) -> None:
+    """Append to ``tight`` the columns ``j`` not yet in it with ``li + ly[j] == e[j]``
+    (increasing ``j``), each with ``idx`` (its row's index in the tree) in ``tight_parent``."""
+    for j, ej in enumerate(e):
+        if not in_tight[j] and li + ly[j] == ej:
+            in_tight[j] = True
+            tight.append(j)
+            tight_parent.append(idx)
+
+
+def _op_hungarian(weights: list, n_rows: int, n_cols: int) -> list:
+    """The op's assignment solver (Kuhn-Munkres, ``metrics/hungarian.cc``), step by step.
+
+    ``weights``: ``n_rows`` lists of ``n_cols`` non-negative ints (rows = the
+    predictions, columns = the GT, in the op's order), padded with zeros to the
+    square ``n x n``, ``n = max(n_rows, n_cols)``. Maximises the weight sum:
+    labels ``lx[i] = max_j w[i][j]``, ``ly = 0``; for each unmatched row in
+    increasing order, an alternating tree from it: columns tight (``lx[i] + ly[j]
+    == w[i][j]``) to the tree's rows are taken in the order found (rows in tree
+    order, columns in increasing order), a matched one adds its row to the tree;
+    when no tight column is left, the labels change by the least slack ``a``
+    (``lx -= a`` on the tree's rows, ``ly += a`` on its columns) and the tight
+    columns are listed anew; a free column ends the tree and the path back to
+    the root is flipped. The same order of operations as the op, so that of
+    several assignments of equal weight it returns the op's.
+
+    Returns ``match[i]``: the column of row ``i``, or -1 for a padding column.
+    """
+    n = max(n_rows, n_cols)
+    edge = [list(r) + [0] * (n - n_cols) for r in weights] + [[0] * n] * (n - n_rows)
+    lx = [max(r) for r in edge]
+    ly = [0] * n
+    col_of = [-1] * n  # row -> column
+    row_of = [-1] * n  # column -> row
+    for root in range(n):  # a matched row stays matched: the first free row is the next
+        if col_of[root] != -1:
+            continue
+        rows_t = [root]                   # the tree's rows (S), root first
+        in_t = [False] * n                # the tree's columns (T) ...
+        t_cols, t_parent = [], []         # ... in order, with their rows' index in S
+        tight, tight_parent = [], []      # columns tight to S (N), in order found
+        in_tight = [False] * n
+
+        _add_tight(edge[root], lx[root], ly, 0, tight, tight_parent, in_tight)
+        while True:
+            if len(tight) == len(t_cols):  # T is a subset of N: N == T
+                a = min(lx[i] + ly[j] - edge[i][j] for i in rows_t
+                        for j in range(n) if not in_t[j])
+                for i in rows_t:
+                    lx[i] -= a
+                for j in t_cols:
+                    ly[j] += a
+                tight.clear()
+                tight_parent.clear()
+                in_tight[:] = [False] * n
+                for idx, i in enumerate(rows_t):
+                    _add_tight(edge[i], lx[i], ly, idx, tight, tight_parent, in_tight)
+            jj = next(k for k, j in enumerate(tight) if not in_t[j])
+            j = tight[jj]
+            in_t[j] = True
+            t_cols.append(j)
+            t_parent.append(tight_parent[jj])
+            z = row_of[j]
+            if z == -1:
+                break
+            rows_t.append(z)
+            _add_tight(edge[z], lx[z], ly, len(rows_t) - 1, tight, tight_parent, in_tight)
+        for k in range(len(t_cols) - 1, -1, -1):  # flip the path: free column -> root
+            if t_cols[k] == j:
+                ii = t_parent[k]
+                i = rows_t[ii]
+                nxt = col_of[i]
+                col_of[i] = j
+                row_of[j] = i
+                j = nxt
+                if ii == 0:
+                    break
+    return [c if c < n_cols else -1 for c in col_of[:n_rows]]
+
+
+def _match_records(p_k: np.ndarray, p_group: np.ndarray, g_group: np.ndarray,
+                   ep: np.ndarray, eg: np.ndarray, ew: np.ndarray):
     """Matches over all cutoffs, as records ``(p, g, lo, hi)``: prediction ``p`` is
     matched to GT ``g`` at cutoff indices ``lo <= i < hi``.
 
-    ``ep, eg, ew``: the matchable pairs (IoU >= threshold, same frame and shard)
-    and their integer weights. Each connected component of this graph is
-    matched on its own; a component with one edge, or one prediction, needs no
-    solver; the others are solved once per distinct set of their predictions.
+    ``p_group`` / ``g_group``: the matching group (frame and shard) of each
+    prediction / GT, in the op's order; ``ep, eg, ew``: the matchable pairs (IoU
+    >= threshold, same group) and their integer weights. The op solves one
+    assignment per group and cutoff over all its predictions (rows) and GT
+    (columns). Where a connected component of the graph of matchable pairs has
+    one maximum-weight matching, that is what the op finds; it is taken directly
+    for a component with one prediction (its best GT) or one GT (its best present
+    prediction, per cutoff) and no two equal weights. Every other component
+    (several predictions and several GT, or equal weights) is solved as the op
+    does: :func:`_op_hungarian` on its group's whole matrix (every prediction
+    present at the cutoff and every GT of the group, zero weights included:
+    they decide ties too), once per distinct set of the group's predictions.
     """
+    z = np.zeros(0, np.int64)
     if ep.size == 0:
-        z = np.zeros(0, np.int64)
         return z, z, z, z
-    from scipy.optimize import linear_sum_assignment
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
+    n_p, n_g = p_k.size, g_group.size
     n = n_p + n_g
     graph = coo_matrix((np.ones(ep.size, np.int8), (ep, n_p + eg)), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     comp = label[ep]
-    order = np.argsort(comp, kind="stable")
+    order = np.lexsort((ew, comp))
     ep, eg, ew, comp = ep[order], eg[order], ew[order], comp[order]
     starts = np.flatnonzero(np.r_[True, comp[1:] != comp[:-1]])
     sizes = np.diff(np.r_[starts, comp.size])
-    # predictions per component: an edge's prediction differs from the previous one
-    # within the component (edges sorted by component, then by prediction)
-    o2 = np.lexsort((ep, comp))
-    ep2, comp2 = ep[o2], comp[o2]
-    new_p = np.r_[True, (ep2[1:] != ep2[:-1]) | (comp2[1:] != comp2[:-1])]
-    n_preds = np.bincount(np.searchsorted(comp[starts], comp2[new_p]), minlength=starts.size)
+    n_preds = np.bincount(label[:n_p], minlength=label.max() + 1)[comp[starts]]
+    n_gts = np.bincount(label[n_p:], minlength=label.max() + 1)[comp[starts]]
+    # equal weights within a component (edges sorted by component, then weight)
+    same_w = np.r_[False, (comp[1:] == comp[:-1]) & (ew[1:] == ew[:-1])]
+    has_tie = np.add.reduceat(same_w, starts) > 0
+    solve = has_tie | ((n_preds > 1) & (n_gts > 1))
 
     rec = []
-    single_pred = n_preds == 1
-    # components with one prediction (one edge included): its best GT, while present
-    sp = np.repeat(single_pred, sizes)
+    # one prediction, distinct weights: its best GT, while the prediction is present
+    sp = np.repeat((n_preds == 1) & ~solve, sizes)
     if np.any(sp):
-        e_p, e_g, e_w, e_c = ep[sp], eg[sp], ew[sp], comp[sp]
-        o = np.lexsort((-e_w, e_c))  # best weight first; of equal ones the first GT (the op's)
-        first = np.r_[True, e_c[o][1:] != e_c[o][:-1]]
-        bp, bg = e_p[o][first], e_g[o][first]
+        e_p, e_g, e_c = ep[sp], eg[sp], comp[sp]
+        last = np.r_[e_c[1:] != e_c[:-1], True]  # the largest weight of each component
+        bp, bg = e_p[last], e_g[last]
         rec.append((bp, bg, np.zeros_like(bp), p_k[bp]))
     rows_p, rows_g, rows_lo, rows_hi = [], [], [], []
     ep_l, eg_l, ew_l, k_l = ep.tolist(), eg.tolist(), ew.tolist(), p_k[ep].tolist()
-    for ci in np.flatnonzero(~single_pred).tolist():
+    # one GT, distinct weights: at each cutoff the best present prediction takes it
+    for ci in np.flatnonzero((n_gts == 1) & (n_preds > 1) & ~solve).tolist():
         s, e = int(starts[ci]), int(starts[ci] + sizes[ci])
-        cp, cg, cw, ck = ep_l[s:e], eg_l[s:e], ew_l[s:e], k_l[s:e]
-        if all(g == cg[0] for g in cg):
-            # one GT: at each cutoff, the best present prediction takes it (of equal
-            # weights, the first listed, as the op's solver does)
-            best_w, best_p, hi = 0, -1, 0
-            for k, w, p in sorted(zip(ck, cw, cp), key=lambda t: (-t[0], t[2])):
-                if k <= 0:
-                    break
-                if k != hi and best_p >= 0:  # the set changes below cutoff hi
+        g = eg_l[s]
+        best_w, best_p, hi = 0, -1, 0
+        for k, w, p in sorted(zip(k_l[s:e], ew_l[s:e], ep_l[s:e]), reverse=True):
+            if k <= 0:
+                break
+            if k != hi:  # the set of predictions changes below cutoff hi
+                if best_p >= 0:
                     rows_p.append(best_p)
-                    rows_g.append(cg[0])
+                    rows_g.append(g)
                     rows_lo.append(k)
                     rows_hi.append(hi)
-                if k != hi:
-                    hi = k
-                if w > best_w or (w == best_w and p < best_p):
-                    best_w, best_p = w, p
-            if best_p >= 0:
-                rows_p.append(best_p)
-                rows_g.append(cg[0])
-                rows_lo.append(0)
-                rows_hi.append(hi)
-            continue
-        up = sorted(set(cp))
-        ug = sorted(set(cg))
-        pi_ = {p: i for i, p in enumerate(up)}
-        gi_ = {g: i for i, g in enumerate(ug)}
-        w = np.zeros((len(up), len(ug)), dtype=np.int64)
-        w[[pi_[p] for p in cp], [gi_[g] for g in cg]] = cw
-        ks = np.asarray(p_k[up])
-        levels = sorted({k for k in ks.tolist() if k > 0}, reverse=True)  # entry points
-        for j, kj in enumerate(levels):
-            lo = levels[j + 1] if j + 1 < len(levels) else 0
-            present = np.flatnonzero(ks >= kj)
-            r, c = linear_sum_assignment(w[present], maximize=True)
-            for a, b in zip(present[r].tolist(), c.tolist()):
-                if w[a, b] > 0:
-                    rows_p.append(up[a])
-                    rows_g.append(ug[b])
-                    rows_lo.append(lo)
-                    rows_hi.append(kj)
+                hi = k
+            if w > best_w:
+                best_w, best_p = w, p
+        if best_p >= 0:
+            rows_p.append(best_p)
+            rows_g.append(g)
+            rows_lo.append(0)
+            rows_hi.append(hi)
+    if np.any(solve):
+        comp_solved = np.zeros(label.max() + 1, bool)
+        comp_solved[comp[starts[solve]]] = True
+        e_grp = p_group[ep]
+        groups = np.unique(e_grp[comp_solved[comp]])
+        p_ord = np.argsort(p_group, kind="stable")
+        g_ord = np.argsort(g_group, kind="stable")
+        e_ord = np.argsort(e_grp, kind="stable")
+        p_lo, p_hi = (np.searchsorted(p_group[p_ord], groups, side=s) for s in ("left", "right"))
+        g_lo, g_hi = (np.searchsorted(g_group[g_ord], groups, side=s) for s in ("left", "right"))
+        e_lo, e_hi = (np.searchsorted(e_grp[e_ord], groups, side=s) for s in ("left", "right"))
+        lab_l = label.tolist()
+        solved_l = comp_solved.tolist()
+        pk_all = p_k.tolist()
+        for gi in range(groups.size):
+            rows = p_ord[p_lo[gi]:p_hi[gi]].tolist()  # increasing index = the op's order
+            cols = g_ord[g_lo[gi]:g_hi[gi]].tolist()
+            col_at = {g: c for c, g in enumerate(cols)}
+            w_of: dict = {}
+            for x in e_ord[e_lo[gi]:e_hi[gi]].tolist():
+                w_of.setdefault(ep_l[x], {})[col_at[eg_l[x]]] = ew_l[x]
+            # cutoffs where a prediction of a solved component is present
+            top = max(pk_all[p] for p in rows if p in w_of and solved_l[lab_l[p]])
+            levels = sorted({pk_all[p] for p in rows if 0 < pk_all[p] <= top}, reverse=True)
+            for j, kj in enumerate(levels):
+                lo = levels[j + 1] if j + 1 < len(levels) else 0
+                present = [p for p in rows if pk_all[p] >= kj]
+                mat = []
+                for p in present:
+                    r = [0] * len(cols)
+                    for c, w in w_of.get(p, {}).items():
+                        r[c] = w
+                    mat.append(r)
+                for p, r, c in zip(present, mat, _op_hungarian(mat, len(present), len(cols))):
+                    if c >= 0 and r[c] > 0 and solved_l[lab_l[p]]:
+                        rows_p.append(p)
+                        rows_g.append(cols[c])
+                        rows_lo.append(lo)
+                        rows_hi.append(kj)
     if rows_p:
         rec.append((np.asarray(rows_p), np.asarray(rows_g), np.asarray(rows_lo),
                     np.asarray(rows_hi)))
     if not rec:
-        z = np.zeros(0, np.int64)
         return z, z, z, z
     return tuple(np.concatenate([r[i] for r in rec]).astype(np.int64) for i in range(4))
 
@@ -744,8 +848,10 @@ def evaluate(frames: Union[Sequence[Mapping[str, Any]], str, Path]) -> dict:
             for gen in ("ALL", "RANGE"):
                 sel = ok if gen == "ALL" else ok & (p_bucket[ep] == g_bucket[eg])
                 e_idx = np.flatnonzero(sel)
-                rp, rg, lo, hi = _match_records(P.shape[0], G.shape[0], p_k, ep[e_idx],
-                                                eg[e_idx], weight[e_idx].astype(np.int64))
+                p_grp = p_frame * 4 + (0 if gen == "ALL" else 1 + p_bucket)
+                g_grp = g_frame * 4 + (0 if gen == "ALL" else 1 + g_bucket)
+                rp, rg, lo, hi = _match_records(p_k, p_grp, g_grp, ep[e_idx], eg[e_idx],
+                                                weight[e_idx].astype(np.int64))
                 # the HA of each record's pair: look the pair up among the edges
                 key_e = ep[e_idx] * max(G.shape[0], 1) + eg[e_idx]
                 key_r = rp * max(G.shape[0], 1) + rg
