@@ -1,17 +1,22 @@
 """The ``mononerd`` command line.
 
 Each subcommand lives in the module that owns the work; that module defines
-``configure_parser(parser)`` and ``run_cli(args) -> int``. This file only lists
-them, so adding a command is one line in ``COMMANDS``.
+``configure_parser(parser)`` and ``run_cli(args) -> int``. This file lists them,
+so adding a command is one line in ``COMMANDS``, and holds the one error report of
+every command (:func:`reports_errors`): a wrong input, a failed write or a
+diverged run is one line ``mononerd CMD: error: ...`` on stderr and exit status 1;
+Ctrl-C exits with 130, SIGTERM with 143 (:class:`Interrupted`).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import json
+import signal
 import sys
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -24,6 +29,50 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "infer": ("mononerd.engine.infer", "detections and pictures for images or dataset frames"),
     "demo": ("mononerd.engine.demo", "synthetic data -> train -> evaluate -> HTML report"),
 }
+
+
+class CommandError(Exception):
+    """An error a command reports as one line (no traceback): the message says what
+    went wrong and what to do."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A signal that stops a command as Ctrl-C does (SIGTERM); ``exit_code`` = 128 + signal."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+        self.exit_code = 128 + int(signum)
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions a command reports in one line: bad input (``ValueError``: the
+    project's ``KittiFormatError``, ``CheckpointError``, ``DataError``), files not
+    found, failed writes (:class:`mononerd.fileio.WriteError`, any ``OSError``: its
+    text names the path), factories that do not import, and :class:`CommandError`."""
+    return (CommandError, ValueError, OSError, ImportError)
+
+
+def reports_errors(command: str) -> Callable:
+    """Decorator of a command's ``run_cli``: the errors of :func:`_user_errors` print
+    ``mononerd COMMAND: error: MESSAGE`` on stderr and return 1; Ctrl-C returns 130,
+    an :class:`Interrupted` signal its ``exit_code`` (both after the command's own
+    message, without a traceback)."""
+
+    def wrap(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        @functools.wraps(run)
+        def run_cli(args: argparse.Namespace) -> int:
+            try:
+                return run(args)
+            except KeyboardInterrupt as exc:
+                return getattr(exc, "exit_code", 130)
+            except _user_errors() as exc:
+                print(f"mononerd {command}: error: {exc}", file=sys.stderr)
+                return 1
+
+        return run_cli
+
+    return wrap
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:  # the `info` command

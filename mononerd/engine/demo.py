@@ -23,12 +23,13 @@ from __future__ import annotations
 import argparse
 import html
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any, Optional
 
+from mononerd.cli import reports_errors
 from mononerd.config import Config, load_config
+from mononerd.fileio import atomic_write, output_dir
 
 __all__ = ["QUICK_MAX_STEPS", "QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
 
@@ -164,20 +165,19 @@ def run_demo(
     """The whole demo (see the module docs); returns the content of ``metrics.json``
     plus ``"report"`` (the path of ``index.html``)."""
     from mononerd.engine.data import build_dataset, prepare_data
-    from mononerd.engine.evaluate import default_device, evaluate_model, load_trained_model
+    from mononerd.engine.evaluate import evaluate_model
     from mononerd.engine.infer import infer_frames
-    from mononerd.engine.model import build_model
+    from mononerd.engine.model import build_model, load_trained_model, resolve_device
     from mononerd.engine.pictures import loss_curve
     from mononerd.engine.trainer import train
     from mononerd.eval.kitti import format_results
 
     t_start = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out)
     cfg = demo_config(config, quick, data, epochs, seed, overrides)
     if quick and max_steps is None:
         max_steps = QUICK_MAX_STEPS
-    device = device or default_device()
+    device = str(resolve_device(device))
     workers = cfg.train.workers if workers is None else workers
     say = print if progress else (lambda *a, **k: None)
     say(f"[demo] config {cfg.name} ({cfg.source}), data {cfg.data.root}, device {device}")
@@ -219,8 +219,8 @@ def run_demo(
     }
     tables = ["# trained\n", format_results(trained["kitti"]) if trained["kitti"] else "",
               "\n# untrained\n", format_results(untrained["kitti"]) if untrained["kitti"] else ""]
-    (out / "ap_table.txt").write_text("".join(tables))
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    atomic_write(out / "ap_table.txt", "".join(tables))
+    atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     index = write_index(out, metrics, pictures, has_loss)
     metrics["total_seconds"] = time.perf_counter() - t_start
     say(f"[demo] done in {metrics['total_seconds']:.0f} s; report: {index.resolve()}")
@@ -243,16 +243,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")  # fmt: skip
 
 
+@reports_errors("demo")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.data.kitti_format import KittiFormatError
-    from mononerd.engine.checkpoint import CheckpointError
-
-    try:
-        run_demo(args.out, args.quick, args.config, args.data, args.device, args.epochs,
-                 args.max_steps, args.seed, args.workers, args.model, not args.quiet)  # fmt: skip
-    except KeyboardInterrupt:
-        return 130
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mononerd demo: error: {exc}", file=sys.stderr)
-        return 1
+    run_demo(args.out, args.quick, args.config, args.data, args.device, args.epochs,
+             args.max_steps, args.seed, args.workers, args.model, not args.quiet)  # fmt: skip
     return 0

@@ -27,15 +27,17 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from mononerd.config import Config, config_from_dict, load_config
+from mononerd.cli import reports_errors
+from mononerd.config import Config, load_config
+from mononerd.engine.model import default_device, load_trained_model, resolve_device
+from mononerd.fileio import atomic_write, output_dir
 
-__all__ = ["configure_parser", "evaluate_checkpoint", "evaluate_model", "run_cli"]
+__all__ = ["configure_parser", "default_device", "evaluate_checkpoint", "evaluate_model",
+           "load_trained_model", "run_cli"]
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
+    atomic_write(path, json.dumps(data, indent=2) + "\n")
 
 
 def evaluate_model(
@@ -76,8 +78,7 @@ def evaluate_model(
     det_dir = None
     if out_dir is not None:
         out_dir = Path(out_dir)
-        det_dir = out_dir / "data"
-        det_dir.mkdir(parents=True, exist_ok=True)
+        det_dir = output_dir(output_dir(out_dir, None) / "data", None)
     near, far = cfg.model.frustum.near, cfg.model.frustum.far
     ids: list[str] = []
     dt_annos: list[dict] = []
@@ -97,7 +98,8 @@ def evaluate_model(
                     ids.append(fid)
                     dt_annos.append(parse_label_lines(lines, f"<detections of {fid}>"))
                     if det_dir is not None:
-                        (det_dir / f"{fid}.txt").write_text("".join(ln + "\n" for ln in lines))
+                        atomic_write(det_dir / f"{fid}.txt", "".join(ln + "\n" for ln in lines),
+                                     fsync=False)  # fmt: skip
                 if "depth" in batch and out.get("depth") is not None:
                     pred = out["depth"].detach().float().cpu()
                     gt = batch["depth"]
@@ -132,28 +134,6 @@ def evaluate_model(
     return result
 
 
-def load_trained_model(
-    ckpt: str | Path,
-    cfg: Optional[Config] = None,
-    device: str | torch.device = "cpu",
-    model_factory=None,
-) -> tuple[torch.nn.Module, Config, dict]:
-    """(model with the checkpoint's weights on ``device``, config, checkpoint). The
-    config is ``cfg`` if given, else the one stored in the checkpoint."""
-    from mononerd.engine.checkpoint import load_checkpoint
-    from mononerd.engine.model import build_model
-
-    state = load_checkpoint(ckpt)
-    if cfg is None:
-        cfg = config_from_dict(state["config"], str(ckpt))
-    model = build_model(cfg, model_factory)
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        raise ValueError(f"{ckpt}: the weights do not fit the model of the config: {exc}") from None
-    return model.to(device), cfg, state
-
-
 def evaluate_checkpoint(
     ckpt: str | Path,
     cfg: Optional[Config] = None,
@@ -168,6 +148,7 @@ def evaluate_checkpoint(
     unless ``cfg``); the data is checked first (:func:`prepare_data`)."""
     from mononerd.engine.data import prepare_data
 
+    device = resolve_device(device)
     model, cfg, state = load_trained_model(ckpt, cfg, device, model_factory)
     from mononerd.config import config_to_dict
     from mononerd.engine.trainer import _diff_keys
@@ -186,10 +167,6 @@ def evaluate_checkpoint(
 # ---------------------------------------------------------------------------
 # command line: mononerd eval
 # ---------------------------------------------------------------------------
-def default_device() -> str:
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("config", help="config file or shipped config name")
     parser.add_argument("--ckpt", required=True, help="checkpoint (e.g. RUN_DIR/last.pt)")
@@ -203,22 +180,17 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="model factory (default: mononerd.models:MonoNeRD)")  # fmt: skip
 
 
+@reports_errors("eval")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.data.kitti_format import KittiFormatError
-    from mononerd.engine.checkpoint import CheckpointError
     from mononerd.eval.kitti import format_results
 
-    try:
-        overrides = {"data.root": args.data} if args.data else {}
-        cfg = load_config(args.config, **overrides)
-        split = args.split or cfg.data.val_split
-        out = Path(args.out) if args.out else Path(args.ckpt).parent / f"eval_{split}"
-        workers = cfg.train.workers if args.workers is None else args.workers
-        res = evaluate_checkpoint(args.ckpt, cfg, split, out, args.device or default_device(),
-                                  args.model, workers=workers, progress=True)  # fmt: skip
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mononerd eval: error: {exc}", file=sys.stderr)
-        return 1
+    overrides = {"data.root": args.data} if args.data else {}
+    cfg = load_config(args.config, **overrides)
+    split = args.split or cfg.data.val_split
+    out = Path(args.out) if args.out else Path(args.ckpt).parent / f"eval_{split}"
+    workers = cfg.train.workers if args.workers is None else args.workers
+    res = evaluate_checkpoint(args.ckpt, cfg, split, out, args.device or default_device(),
+                              args.model, workers=workers, progress=True)  # fmt: skip
     if res["kitti"] is not None:
         sys.stdout.write(format_results(res["kitti"]))
     if res["depth_mae"] is not None:

@@ -16,7 +16,9 @@ from typing import Optional, Sequence
 
 import torch
 
+from mononerd.cli import reports_errors
 from mononerd.config import Config
+from mononerd.fileio import atomic_write, output_dir
 
 __all__ = ["configure_parser", "infer_frames", "predict", "run_cli", "sample_from_files"]
 
@@ -64,8 +66,7 @@ def infer_frames(
     from mononerd.data.kitti import collate_kitti
     from mononerd.engine.pictures import save_frame_pictures
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_dir(out_dir, None)
     done: dict[str, dict] = {}
     for sample in samples:
         batch = collate_kitti([sample])
@@ -73,7 +74,7 @@ def infer_frames(
         fid = sample["frame_id"]
         lines = [str(ln) for ln in out["detections"][0]["kitti_lines"]]
         txt = out_dir / f"{fid}.txt"
-        txt.write_text("".join(ln + "\n" for ln in lines))
+        atomic_write(txt, "".join(ln + "\n" for ln in lines), fsync=False)
         pics = save_frame_pictures(out_dir, fid, batch, out, cfg) if pictures else {}
         done[fid] = {"txt": str(txt), "pictures": pics, "detections": len(lines)}
     return done
@@ -94,11 +95,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="model factory (default: mononerd.models:MonoNeRD)")  # fmt: skip
 
 
+@reports_errors("infer")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.data.kitti_format import KittiFormatError
-    from mononerd.engine.checkpoint import CheckpointError
     from mononerd.engine.data import build_dataset
-    from mononerd.engine.evaluate import default_device, load_trained_model
+    from mononerd.engine.model import load_trained_model, resolve_device
 
     if (args.image is None) == (args.data is None):
         print("mononerd infer: error: give --image IMG --calib CALIB, or --data DIR [--ids ...]",
@@ -107,22 +107,19 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.image is not None and args.calib is None:
         print("mononerd infer: error: --image needs --calib", file=sys.stderr)
         return 2
-    device = args.device or default_device()
-    try:
-        model, cfg, _ = load_trained_model(args.ckpt, None, device, args.model)
-        if args.image is not None:
-            samples = [sample_from_files(args.image, args.calib, cfg)]
-        else:
-            cfg.data.root = args.data
-            split = args.split or cfg.data.val_split
-            ds = build_dataset(cfg, split, ids=args.ids)
-            if args.ids is None:
-                ds.frames = ds.frames[:4]
-            samples = [ds[i] for i in range(len(ds))]
-        done = infer_frames(model, cfg, samples, args.out, device, not args.no_pictures)
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mononerd infer: error: {exc}", file=sys.stderr)
-        return 1
+    device = resolve_device(args.device)
+    output_dir(args.out)
+    model, cfg, _ = load_trained_model(args.ckpt, None, device, args.model)
+    if args.image is not None:
+        samples = [sample_from_files(args.image, args.calib, cfg)]
+    else:
+        cfg.data.root = args.data
+        split = args.split or cfg.data.val_split
+        ds = build_dataset(cfg, split, ids=args.ids)
+        if args.ids is None:
+            ds.frames = ds.frames[:4]
+        samples = [ds[i] for i in range(len(ds))]
+    done = infer_frames(model, cfg, samples, args.out, device, not args.no_pictures)
     for fid, info in done.items():
         print(f"{fid}: {info['detections']} detections -> {info['txt']}")
     print(f"pictures and detections in {args.out}")

@@ -11,16 +11,18 @@ On the command line ``--model MODULE:NAME`` names another factory, and ``mononer
 from __future__ import annotations
 
 import importlib
+import os
 import random
+from pathlib import Path
 from typing import Callable, Optional, Union
 
 import numpy as np
 import torch
 
-from mononerd.config import Config
+from mononerd.config import Config, config_from_dict
 
-__all__ = ["ModelFactory", "build_model", "build_teacher", "resolve_model_factory",
-           "seed_everything"]
+__all__ = ["ModelFactory", "build_model", "build_teacher", "default_device",
+           "load_trained_model", "resolve_device", "resolve_model_factory", "seed_everything"]
 
 ModelFactory = Callable[[Config], torch.nn.Module]
 DEFAULT_MODEL = "mononerd.models:MonoNeRD"
@@ -68,3 +70,42 @@ def build_teacher(cfg: Config, factory: Union[str, ModelFactory], device=None) -
         raise ValueError(f"the teacher factory {factory!r} returned "
                          f"{type(teacher).__name__}, not a torch.nn.Module")
     return teacher.to(device).eval().requires_grad_(False)
+
+
+def default_device() -> str:
+    """``"cuda"`` when CUDA is available, else ``"cpu"``."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def resolve_device(device: Optional[Union[str, torch.device]] = None,
+                   local_rank: int = 0) -> torch.device:  # fmt: skip
+    """The device of ``--device`` (None: :func:`default_device`); a bare ``"cuda"`` is
+    ``cuda:local_rank``. ``cuda`` without CUDA raises ``ValueError``."""
+    device = str(device or default_device())
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda but CUDA is not available (use --device cpu)")
+        return torch.device("cuda", local_rank if device == "cuda" else torch.device(device).index)
+    return torch.device(device)
+
+
+def load_trained_model(
+    ckpt: Union[str, os.PathLike],
+    cfg: Optional[Config] = None,
+    device: Union[str, torch.device] = "cpu",
+    model_factory=None,
+) -> tuple[torch.nn.Module, Config, dict]:
+    """(model with the checkpoint's weights on ``device``, config, checkpoint). The
+    config is ``cfg`` if given, else the one stored in the checkpoint. A checkpoint
+    without a config (when ``cfg`` is None), weights that do not fit the model or hold
+    inf/NaN raise :class:`mononerd.engine.checkpoint.CheckpointError`."""
+    from mononerd.engine.checkpoint import load_checkpoint, load_weights, require
+
+    device = resolve_device(device)
+    state = load_checkpoint(ckpt)
+    if cfg is None:
+        require(state, ["config"], ckpt, "build its model (or pass the config)")
+        cfg = config_from_dict(state["config"], str(ckpt))
+    model = build_model(cfg, model_factory)
+    load_weights(model, state["model"], Path(ckpt))
+    return model.to(device), cfg, state

@@ -8,14 +8,26 @@ gradient clipping (``cfg.train.grad_clip``), a seeded data order per epoch
 Files in ``RUN_DIR``:
 
 - ``last.pt`` after every epoch and at the end (also when stopped by
-  ``max_steps`` or Ctrl-C); ``epoch_N.pt`` every ``cfg.train.checkpoint_every``
-  epochs, the newest ``keep_checkpoints`` kept (:mod:`mononerd.engine.checkpoint`).
+  ``max_steps``, Ctrl-C or SIGTERM); ``epoch_N.pt`` every ``cfg.train.checkpoint_every``
+  epochs, the newest ``keep_checkpoints`` kept (:mod:`mononerd.engine.checkpoint`);
+  a resumed run writes the ``epoch_N.pt`` of its checkpoint when a kill lost it.
+- ``.lock``: one job at a time holds the folder (``flock``, released by the kernel
+  when the job ends, also when it is killed); a second job on it stops with an error
+  before touching anything. The temporary files of killed saves are removed at start.
 - ``log.jsonl``: one JSON object a line: per logged step ``{"step", "epoch",
   "lr", "loss", <each loss term>, "grad_norm", "seconds"}`` (``step`` = steps done,
   ``seconds`` = the step's wall time); per evaluation ``{"eval": <eval-kitti
   layout>, "depth_mae", "step", "epoch"}``. TensorBoard events in ``tb/`` when
   tensorboard is installed.
 - ``eval/``: the latest evaluation (:func:`mononerd.engine.evaluate.evaluate_model`).
+
+Faults: a non-finite loss or gradient norm stops the run with
+:class:`TrainingDiverged` ("training diverged at step N") before the optimizer
+step, and a checkpoint is only written when every weight and optimizer moment is
+finite, so a diverged run leaves the last good ``last.pt``. SIGTERM is handled as
+Ctrl-C (``last.pt`` saved at the current step, then :class:`mononerd.cli.Interrupted`);
+a second Ctrl-C / SIGTERM during that save abandons it (the previous ``last.pt``
+stays). A failed write (full disk) raises :class:`mononerd.fileio.WriteError`.
 
 Exactness: ``resume`` restores weights, optimizer, step, the RNG states of every
 rank and the data-order generator, and skips the batches of the current epoch
@@ -36,17 +48,29 @@ or batch norm breaks this equality.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
+import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Callable, Optional, Union
 
 import torch
 
+from mononerd.cli import CommandError, Interrupted, reports_errors
 from mononerd.config import Config, config_to_dict, load_config
+from mononerd.fileio import atomic_write, output_dir, write_error
 
-__all__ = ["configure_parser", "run_cli", "train"]
+__all__ = ["TrainingDiverged", "configure_parser", "run_cli", "train"]
+
+
+class TrainingDiverged(CommandError):
+    """The loss, the gradients or the weights became non-finite; nothing non-finite
+    was written over the last checkpoint."""
 
 
 class RunLog:
@@ -55,7 +79,7 @@ class RunLog:
     def __init__(self, run_dir: Path, keep_until: Optional[int], tensorboard: bool = True):
         self.path = run_dir / "log.jsonl"
         if keep_until is None:
-            self.path.write_text("")
+            atomic_write(self.path, "")
         elif self.path.is_file():  # resumed: drop what a killed run logged after its checkpoint
             kept = []
             for line in self.path.read_text().splitlines():
@@ -64,7 +88,7 @@ class RunLog:
                         kept.append(line + "\n")
                 except json.JSONDecodeError:
                     continue  # a line cut by a kill
-            self.path.write_text("".join(kept))
+            atomic_write(self.path, "".join(kept))  # a failed write keeps the old log
         self.file = open(self.path, "a", encoding="utf-8")
         self.tb = None
         if tensorboard:
@@ -76,8 +100,11 @@ class RunLog:
                 self.tb = None
 
     def write(self, record: dict) -> None:
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
+        try:
+            self.file.write(json.dumps(record) + "\n")
+            self.file.flush()
+        except OSError as exc:
+            raise write_error(self.path, exc, "writing the log") from None
         if self.tb is None:
             return
         step = record.get("step", 0)
@@ -94,18 +121,12 @@ class RunLog:
                     self.tb.add_scalar(f"train/{k}", v, step)
 
     def close(self) -> None:
-        self.file.close()
+        try:
+            self.file.close()
+        except OSError:  # the write that failed was reported
+            pass
         if self.tb is not None:
             self.tb.close()
-
-
-def _resolve_device(device: Optional[str], local_rank: int) -> torch.device:
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ValueError("--device cuda but CUDA is not available")
-        return torch.device("cuda", local_rank if device == "cuda" else torch.device(device).index)
-    return torch.device(device)
 
 
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -125,15 +146,14 @@ def _grad_norm(params: list[torch.Tensor]) -> float:
                                                        for g in grads])))  # fmt: skip
 
 
-def _check_data(cfg: Config, splits: list[str], dist, progress: bool) -> None:
-    """prepare_data on rank 0 (it may generate the synthetic set), then on the others;
-    an error on rank 0 is raised on every rank."""
-    from mononerd.engine.data import DataError, prepare_data
-
+def _on_main(dist, fn: Callable[[], Any], error: type = CommandError) -> Any:
+    """``fn()`` on rank 0 (its result there, None on the others); an error on rank 0 is
+    raised on every rank (as ``error`` with its message on the others)."""
     msg = None
+    result = None
     if dist.is_main:
         try:
-            prepare_data(cfg, splits, progress=progress)
+            result = fn()
         except Exception as exc:
             if not dist.enabled:
                 raise
@@ -143,9 +163,72 @@ def _check_data(cfg: Config, splits: list[str], dist, progress: bool) -> None:
     if msg is not None:
         if dist.is_main:
             raise err
-        raise DataError(msg)
+        raise error(msg)
+    return result
+
+
+def _check_data(cfg: Config, splits: list[str], dist, progress: bool) -> None:
+    """prepare_data on rank 0 (it may generate the synthetic set), then on the others;
+    an error on rank 0 is raised on every rank."""
+    from mononerd.engine.data import DataError, prepare_data
+
+    _on_main(dist, lambda: prepare_data(cfg, splits, progress=progress), DataError)
     if not dist.is_main:
         prepare_data(cfg, splits, progress=False, generate=False)
+
+
+def _check_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    from mononerd.engine.checkpoint import CheckpointError
+
+    last = run_dir / "last.pt"
+    if resume and not last.is_file():
+        raise CheckpointError(f"{last}: nothing to resume (no checkpoint in {run_dir})")
+    if not resume and not overwrite and last.is_file():
+        raise ValueError(f"{run_dir} already holds a run ({last}); pass --resume to continue "
+                         f"it or choose another --out")  # fmt: skip
+
+
+def _hold_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> int:
+    """Create and lock ``run_dir`` (checked again under the lock), remove the temporary
+    files of killed saves; returns the lock's file descriptor."""
+    from mononerd.engine.checkpoint import clean_temporary_files, lock_run_dir
+
+    output_dir(run_dir, "--out")
+    fd = lock_run_dir(run_dir)
+    try:
+        _check_run_dir(run_dir, resume, overwrite)
+        clean_temporary_files(run_dir)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises :class:`Interrupted` (a ``KeyboardInterrupt``) in the main thread
+    while the block runs, so that it is handled as Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _diverged(step: int, what: str, tc, last: Path, saved_at: Optional[int]) -> TrainingDiverged:
+    kept = (f"{last} (step {saved_at}) is the last good checkpoint" if saved_at is not None
+            else "no checkpoint was written")  # fmt: skip
+    clip = f"train.grad_clip (now {tc.grad_clip})" if tc.grad_clip else "a train.grad_clip"
+    return TrainingDiverged(
+        f"training diverged at step {step}: {what}; {kept}. Try a lower train.lr "
+        f"(now {tc.lr:g}) or {clip}, then start again (or --resume from a good checkpoint)")
 
 
 def train(
@@ -171,7 +254,8 @@ def train(
     "epoch", "steps_per_epoch", "total_steps", "seconds" (wall time of the
     training loop and checkpoints, without evaluation), "eval" (the last
     :func:`evaluate_model` result or None), "checkpoint", "interrupted"}``.
-    Ctrl-C saves ``last.pt`` and re-raises. ``teacher_factory``: ``cfg -> nn.Module``
+    Ctrl-C (and SIGTERM, under :func:`run_cli`) saves ``last.pt`` and re-raises;
+    a diverged run raises :class:`TrainingDiverged`. ``teacher_factory``: ``cfg -> nn.Module``
     (or ``"module:name"``), the LiDAR teacher of feature imitation
     (``model.loss.imitation > 0``; :func:`mononerd.engine.model.build_teacher`).
     """
@@ -183,7 +267,10 @@ def train(
         copy_checkpoint,
         get_rng_state,
         load_checkpoint,
+        load_weights,
+        non_finite,
         prune_checkpoints,
+        require,
         save_checkpoint,
         set_rng_state,
     )
@@ -196,29 +283,34 @@ def train(
     )
     from mononerd.engine.distributed import init_distributed
     from mononerd.engine.evaluate import evaluate_model
-    from mononerd.engine.model import build_model, build_teacher, seed_everything
+    from mononerd.engine.model import build_model, build_teacher, resolve_device, seed_everything
     from mononerd.engine.schedule import LRSchedule
     from mononerd.eval.kitti import format_results
 
     tc = cfg.train
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / cfg.name
     workers = tc.workers if workers is None else workers
-    if cfg.data.cache:
-        workers = 0  # the in-memory cache lives in this process
     if max_steps is not None and max_steps < 0:
         raise ValueError("max_steps must be >= 0")
+    if tc.epochs < 1:
+        raise ValueError(f"train.epochs must be >= 1 (--epochs), got {tc.epochs}")
+    if workers < 0:
+        raise ValueError(f"train.workers must be >= 0 (--workers), got {workers}")
     last = run_dir / "last.pt"
-    if resume and not last.is_file():
-        raise CheckpointError(f"{last}: nothing to resume (no checkpoint in {run_dir})")
-    if not resume and not overwrite and last.is_file():
-        raise ValueError(f"{run_dir} already holds a run ({last}); pass --resume to continue "
-                         f"it or choose another --out")  # fmt: skip
+    _check_run_dir(run_dir, resume, overwrite)
 
     dist = init_distributed(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     prev_det = torch.are_deterministic_algorithms_enabled()
     prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    lock = None
     try:
-        dev = _resolve_device(device, dist.local_rank)
+        dev = resolve_device(device, dist.local_rank)
+        lock = _on_main(dist, lambda: _hold_run_dir(run_dir, resume, overwrite))
+        if cfg.data.cache and workers:
+            if dist.is_main:
+                print(f"data.cache keeps the samples in this process: --workers {workers} "
+                      f"ignored, loading in the main process", file=sys.stderr)  # fmt: skip
+            workers = 0  # the in-memory cache lives in this process
         if deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
         splits = [cfg.data.train_split] + ([cfg.data.val_split] if evaluate else [])
@@ -246,9 +338,11 @@ def train(
         schedule = LRSchedule(optimizer, tc, spe)
         seed_everything(tc.seed + dist.rank)
         step = 0
+        saved_at: Optional[int] = None  # the step last.pt holds (None: none written)
         if resume:
             state = load_checkpoint(last, map_location="cpu")
-            diff = _diff_keys(config_to_dict(cfg), state.get("config", {}))
+            require(state, ["optimizer", "scheduler", "step", "rng", "config"], last, "resume")
+            diff = _diff_keys(config_to_dict(cfg), state["config"])
             model_diff = [k for k in diff if k.startswith("model.")]
             if model_diff:
                 raise ValueError(f"{last}: the config's model differs from the checkpoint's "
@@ -256,10 +350,14 @@ def train(
             if diff and dist.is_main:
                 print(f"resume: config differs from the checkpoint's in {', '.join(diff)}",
                       file=sys.stderr)  # fmt: skip
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            schedule.load_state_dict(state["scheduler"])
-            step = int(state["step"])
+            load_weights(model, state["model"], last)
+            try:
+                optimizer.load_state_dict(state["optimizer"])
+                schedule.load_state_dict(state["scheduler"])
+            except (ValueError, KeyError, RuntimeError) as exc:
+                raise CheckpointError(f"{last}: its optimizer state does not fit the model's "
+                                      f"parameters ({exc})") from None  # fmt: skip
+            step = saved_at = int(state["step"])
             ranks = state["rng"]["ranks"]
             if len(ranks) == W:
                 set_rng_state(ranks[dist.rank])
@@ -277,10 +375,17 @@ def train(
 
         log = None
         if dist.is_main:
-            run_dir.mkdir(parents=True, exist_ok=True)
             if not resume:
                 for p in run_dir.glob("epoch_*.pt"):
                     p.unlink()
+            else:  # a kill between last.pt and its epoch_N.pt lost the latter
+                done, rest = divmod(step, spe)
+                every = tc.checkpoint_every
+                epoch_file = run_dir / f"epoch_{done}.pt"
+                lost = rest == 0 and done and every > 0 and done % every == 0
+                if lost and not epoch_file.is_file():
+                    copy_checkpoint(last, epoch_file)
+                    prune_checkpoints(run_dir, tc.keep_checkpoints)
             log = RunLog(run_dir, step if resume else None, tensorboard)
         result: dict[str, Any] = {"run_dir": str(run_dir), "steps_per_epoch": spe,
                                   "total_steps": total, "eval": None, "interrupted": False,
@@ -288,6 +393,12 @@ def train(
         order_state: dict[str, Any] = {}
 
         def checkpoint(epoch_file: Optional[int] = None) -> None:
+            nonlocal saved_at
+            bad = non_finite({"model": model.state_dict(),
+                              "optimizer": optimizer.state_dict()["state"]})  # fmt: skip
+            if bad:
+                raise _diverged(step, f"non-finite values in {', '.join(bad[:3])}", tc, last,
+                                saved_at)  # fmt: skip
             rng = dist.gather(get_rng_state())
             if not dist.is_main:
                 return
@@ -302,6 +413,7 @@ def train(
                 "world_size": W,
             }
             save_checkpoint(state, last)
+            saved_at = step
             if epoch_file is not None:
                 copy_checkpoint(last, run_dir / f"epoch_{epoch_file}.pt")
                 prune_checkpoints(run_dir, tc.keep_checkpoints)
@@ -321,7 +433,7 @@ def train(
         ema = None
         eval_seconds = 0.0
         t_loop = time.perf_counter()
-        evaluated_at = saved_at = None
+        evaluated_at = epoch_saved_at = None
         try:
             while step < stop:
                 epoch, skip = divmod(step, spe)
@@ -338,18 +450,30 @@ def train(
                 for batch in loader:
                     t0 = time.perf_counter()
                     lr = schedule.set_step(step)
-                    out = net(to_device(batch, dev))
+                    try:
+                        out = net(to_device(batch, dev))
+                    except ValueError as exc:  # an op refusing inf/NaN inputs
+                        if "finite" not in str(exc):
+                            raise
+                        raise _diverged(step + 1, f"the forward pass met non-finite values "
+                                        f"({exc})", tc, last, saved_at) from None  # fmt: skip
                     loss = out["loss"]
-                    if not torch.isfinite(loss.detach()).all():
+                    # one host sync (as the log's float(loss)); under DDP the non-finite
+                    # gradients of one rank reach every rank, so all stop at the check below
+                    bad_loss = not bool(torch.isfinite(loss.detach()).all())
+                    if bad_loss and not dist.enabled:
                         terms = {k: float(v) for k, v in out.get("losses", {}).items()}
-                        raise FloatingPointError(f"loss is {float(loss)} at step {step} "
-                                                 f"(terms: {terms})")  # fmt: skip
+                        raise _diverged(step + 1, f"the loss is {float(loss)} (terms: {terms})",
+                                        tc, last, saved_at)  # fmt: skip
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     if tc.grad_clip is not None:
                         gnorm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
                     else:
                         gnorm = _grad_norm(params)
+                    if bad_loss or not math.isfinite(gnorm):  # no step: the weights stay good
+                        raise _diverged(step + 1, f"the loss is {float(loss)}, the gradient "
+                                        f"norm {gnorm}", tc, last, saved_at)  # fmt: skip
                     optimizer.step()
                     step += 1
                     seconds = time.perf_counter() - t0
@@ -368,24 +492,22 @@ def train(
                     done = step // spe
                     every = tc.checkpoint_every
                     checkpoint(done if every > 0 and done % every == 0 else None)
-                    saved_at = step
+                    epoch_saved_at = step
                     if evaluate and tc.eval_every > 0 and done % tc.eval_every == 0:
                         t_eval = time.perf_counter()
                         run_eval()
                         eval_seconds += time.perf_counter() - t_eval
                         evaluated_at = step
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             result["interrupted"] = True
             bar.close()
-            if dist.is_main:
-                print(f"\ninterrupted at step {step}: saving {last}", file=sys.stderr)
-            checkpoint()
+            _save_interrupted(exc, checkpoint, step, last, lambda: saved_at, dist.is_main)
             raise
         finally:
             bar.close()
             if log is not None and result["interrupted"]:
                 log.close()
-        if saved_at != step:
+        if epoch_saved_at != step:
             checkpoint()
         train_seconds = time.perf_counter() - t_loop - eval_seconds
         if evaluate and evaluated_at != step:
@@ -403,7 +525,26 @@ def train(
         return result
     finally:
         torch.use_deterministic_algorithms(prev_det, warn_only=prev_warn)
+        if lock is not None:
+            os.close(lock)
         dist.close()
+
+
+def _save_interrupted(exc: KeyboardInterrupt, checkpoint: Callable[[], None], step: int,
+                      last: Path, saved_at: Callable[[], Optional[int]], main: bool) -> None:
+    """The save of a Ctrl-C / SIGTERM: ``last.pt`` at ``step``; a second interrupt
+    during it abandons the save (the previous file stays) and re-raises the first."""
+    say = (lambda m: print(m, file=sys.stderr, flush=True)) if main else (lambda m: None)
+    why = f"terminated ({exc.args[0]})" if isinstance(exc, Interrupted) else "interrupted"
+    say(f"\n{why} at step {step}: saving {last} (press Ctrl-C again to give up the save)")
+    try:
+        checkpoint()
+    except KeyboardInterrupt:
+        held = saved_at()
+        say(f"interrupted again: the save was abandoned; {last} "
+            + (f"still holds step {held}" if held is not None else "was not written"))
+        raise exc from None
+    say(f"saved {last} at step {step}; continue with --resume")
 
 
 # ---------------------------------------------------------------------------
@@ -443,22 +584,14 @@ def config_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+@reports_errors("train")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.data.kitti_format import KittiFormatError
-    from mononerd.engine.checkpoint import CheckpointError
-
-    try:
-        cfg = load_config(args.config, **config_overrides(args))
+    cfg = load_config(args.config, **config_overrides(args))
+    with _sigterm_as_interrupt():
         res = train(cfg, args.out, resume=args.resume, max_steps=args.max_steps,
                     device=args.device, workers=args.workers, model_factory=args.model,
                     progress=not args.quiet, evaluate=not args.no_eval,
                     overwrite=args.overwrite, teacher_factory=args.teacher)  # fmt: skip
-    except KeyboardInterrupt:
-        return 130
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mononerd train: error: {exc}", file=sys.stderr)
-        return 1
     print(f"trained to step {res['step']} ({res['seconds']:.1f} s of training); "
           f"checkpoint {res['checkpoint']}")
     return 0
-
