@@ -39,7 +39,8 @@ def write_error(path: Union[str, os.PathLike], exc: BaseException,
     if code in _FULL:
         reason = "the disk is full (or a file-size limit was reached)"
     elif isinstance(exc, RuntimeError) and ("unexpected pos" in text or "write failed" in text):
-        reason = f"the write failed: is the disk full (or a file-size limit reached)? ({text})"
+        reason = (f"the write stopped short: the disk is full (or a file-size limit was "
+                  f"reached)? ({text})")
     elif code in _DENIED:
         reason = f"not writable ({os.strerror(code)})"
     elif code == errno.ENOTDIR:

@@ -94,11 +94,22 @@ class PreprocessConfig:
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image as uint8 ``[H, W, 3]`` RGB; a missing or undecodable (e.g.
-    truncated) file raises :class:`KittiFormatError` naming it."""
+    truncated) file raises :class:`KittiFormatError` naming it. A 16-bit grayscale
+    image (PIL mode ``I;16``) is scaled to 8 bits (``v * 255 / 65535``, rounded) and
+    repeated over the three channels; other integer or float modes (``I``, ``F``)
+    are refused (their range is unknown)."""
     from PIL import Image
 
     try:
         with Image.open(path) as im:
+            if im.mode.startswith("I;16"):
+                v = np.asarray(im).astype(np.float64)
+                g = np.floor(v * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+                return np.ascontiguousarray(np.repeat(g[..., None], 3, axis=2))
+            if im.mode in ("I", "F"):
+                raise KittiFormatError(path, f"image mode {im.mode!r} (32-bit integer or float "
+                                             f"pixels) is not supported: expected 8-bit RGB or "
+                                             f"grayscale, or 16-bit grayscale")  # fmt: skip
             return np.array(im.convert("RGB"))
     except FileNotFoundError:
         raise KittiFormatError(path, "file not found") from None

@@ -39,6 +39,7 @@ import numpy as np
 __all__ = [
     "ANNO_KEYS",
     "KITTI_CLASSES",
+    "KITTI_TYPES",
     "KITTI_IMAGE_SHAPE",
     "KITTI_P2",
     "MAX_OCCLUSION",
@@ -61,6 +62,9 @@ __all__ = [
 
 # the benchmark's three evaluated classes
 KITTI_CLASSES = ("Car", "Pedestrian", "Cyclist")
+# every object type of KITTI's label files (the devkit's readme)
+KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc",
+               "DontCare")
 # difficulty d (0 easy, 1 moderate, 2 hard): 2D box height > MIN_HEIGHT[d] px, occlusion
 # <= MAX_OCCLUSION[d], truncation <= MAX_TRUNCATION[d] (the official devkit's limits)
 MIN_HEIGHT = (40.0, 25.0, 25.0)
@@ -127,8 +131,8 @@ def _floats(tokens: Sequence[str], path, line: int, what: str) -> list[float]:
             v = float(tok)
         except ValueError:
             raise KittiFormatError(path, f"{what}: {tok!r} is not a number", line) from None
-        if math.isnan(v):
-            raise KittiFormatError(path, f"{what}: value is nan", line)
+        if not math.isfinite(v):
+            raise KittiFormatError(path, f"{what}: value {tok!r} is not finite", line)
         out.append(v)
     return out
 

@@ -37,6 +37,7 @@ from typing import Optional
 
 import numpy as np
 
+from mononerd.cli import reports_errors
 from mononerd.data.kitti_format import (
     KITTI_P2,
     Calibration,
@@ -742,6 +743,7 @@ def make_synthetic(
     config: Optional[SyntheticConfig] = None,
     workers: Optional[int] = None,
     progress: bool = True,
+    stamp: Optional[str] = None,
     **overrides,
 ) -> dict:
     """Write a synthetic KITTI-format dataset to ``out_dir`` (see the module docstring).
@@ -749,13 +751,26 @@ def make_synthetic(
     ``config`` fields can also be given as keyword ``overrides`` (e.g.
     ``size=(96, 320)``). ``workers``: processes (default: up to 2, one per CPU;
     1 = in this process). Returns ``{"frames", "objects", "seconds", "root"}``.
+
+    ``out_dir`` must be missing, empty or a dataset this function wrote (its
+    ``SYNTHETIC`` marker file; see :func:`check_writable`): anything else raises
+    ``FileExistsError`` and nothing is written. The marker says "incomplete" until
+    the last frame is written, then records ``frames``, ``seed`` and the options
+    (``stamp``, when given).
     """
     from tqdm import tqdm
 
     cfg = replace(config or SyntheticConfig(), **overrides)
     if frames < 1:
-        raise ValueError("frames must be >= 1")
+        raise ValueError(f"frames must be >= 1 (--frames), got {frames}")
+    if not 0.0 <= cfg.val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1) (--val-fraction), got {cfg.val_fraction}")
     root = Path(out_dir)
+    check_writable(root)
+    from mononerd.fileio import output_dir
+
+    output_dir(root, None)
+    (root / MARKER).write_text(_INCOMPLETE)  # ours from now on; complete when stamped
     base = root / "training"
     for sub in _SUBDIRS:
         (base / sub).mkdir(parents=True, exist_ok=True)
@@ -785,6 +800,9 @@ def make_synthetic(
                 n_obj += count
                 bar.update()
     bar.close()
+    (root / MARKER).write_text(stamp if stamp is not None else
+                               _stamp(frames, seed, overrides if config is None else
+                                      {"config": config, **overrides}))  # fmt: skip
     return {
         "root": str(root),
         "frames": frames,
@@ -793,18 +811,49 @@ def make_synthetic(
     }
 
 
+MARKER = "SYNTHETIC"  # the marker file of a folder written by make_synthetic
+_INCOMPLETE = "incomplete: mononerd make-synthetic is writing (or was stopped)\n"
+
+
+def _stamp(frames: int, seed: int, options: dict) -> str:
+    return f"frames={frames} seed={seed} {sorted(options.items())!r}\n"
+
+
+def check_writable(root: Path) -> None:
+    """Raise ``FileExistsError`` unless generating into ``root`` loses nothing: ``root``
+    is missing, an empty folder, or carries the ``SYNTHETIC`` marker of
+    :func:`make_synthetic`. The message says what is there and how to proceed."""
+    if not root.exists():
+        return
+    if not root.is_dir():
+        raise FileExistsError(f"{root} is a file, not a folder: the synthetic dataset needs "
+                              f"a missing or empty folder")  # fmt: skip
+    if (root / MARKER).is_file():
+        return
+    entries = sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir())
+    if not entries:
+        return
+    shown = ", ".join(entries[:6]) + (f", ... ({len(entries)} entries)" if len(entries) > 6 else "")
+    raise FileExistsError(
+        f"{root} holds files not written by make-synthetic ({shown}) and no {MARKER} "
+        f"marker: the synthetic dataset is only generated into a missing or empty folder or "
+        f"one it made, so nothing was written. If this is a real dataset, use a config "
+        f"without data.synthetic (e.g. kitti) or an --out/--data elsewhere; if it is a "
+        f"synthetic set made before the marker existed, delete the folder to regenerate it")
+
+
 def ensure_synthetic(
     out_dir: str | os.PathLike, frames: int = 200, seed: int = 0, **kwargs
 ) -> Path:
     """Create the dataset unless ``out_dir`` already holds one made with the same
-    ``frames``, ``seed`` and options (recorded in ``out_dir/SYNTHETIC``); returns its root."""
+    ``frames``, ``seed`` and options (recorded in ``out_dir/SYNTHETIC``); returns its root.
+    Only a missing, empty or marked folder is written (:func:`check_writable`)."""
     root = Path(out_dir)
-    stamp = f"frames={frames} seed={seed} {sorted(kwargs.items())!r}\n"
-    marker = root / "SYNTHETIC"
+    stamp = _stamp(frames, seed, kwargs)
+    marker = root / MARKER
     if marker.is_file() and marker.read_text() == stamp:
         return root
-    make_synthetic(root, frames, seed, **kwargs)
-    marker.write_text(stamp)
+    make_synthetic(root, frames, seed, stamp=stamp, **kwargs)
     return root
 
 
@@ -823,7 +872,8 @@ def _size(text: str) -> tuple[int, int]:
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory (KITTI layout)")
-    parser.add_argument("--frames", type=int, default=200, help="number of frames (%(default)s)")
+    parser.add_argument("--frames", type=_positive, default=200,
+                        help="number of frames (%(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (%(default)s)")
     size = parser.add_mutually_exclusive_group()
     size.add_argument(
@@ -832,12 +882,34 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     size.add_argument("--small", action="store_true", help="half size, 188x621")
     parser.add_argument("--no-pedestrians", action="store_true", help="cars and vans only")
     parser.add_argument(
-        "--val-fraction", type=float, default=0.5, help="share of val (%(default)s)"
+        "--val-fraction", type=_fraction, default=0.5, help="share of val, in [0, 1) (%(default)s)"
     )
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
+    parser.add_argument("--workers", type=_positive, default=None,
+                        help="processes (default: up to 2)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
+    return v
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return v
+
+
+@reports_errors("make-synthetic")
 def run_cli(args: argparse.Namespace) -> int:
     size = (188, 621) if args.small else (args.size or _KITTI_SIZE)
     info = make_synthetic(

@@ -135,12 +135,33 @@ def lock_run_dir(run_dir: Path) -> int:
     except OSError:
         holder = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
         os.close(fd)
-        who = f" (process {holder})" if holder else ""
-        raise RunLockedError(f"{run_dir} is in use by another job{who}: wait for it to end or "
-                             f"choose another --out") from None  # fmt: skip
+        raise _locked(run_dir, holder) from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return fd
+
+
+def _locked(run_dir: Path, holder: str) -> RunLockedError:
+    who = f" (process {holder})" if holder else ""
+    return RunLockedError(f"{run_dir} is in use by another job{who}: wait for it to end or "
+                          f"choose another --out")  # fmt: skip
+
+
+def check_unlocked(run_dir: Path) -> None:
+    """Raise :class:`RunLockedError` when a process holds ``run_dir`` (:func:`lock_run_dir`);
+    creates nothing."""
+    import fcntl
+
+    try:
+        fd = os.open(run_dir / ".lock", os.O_RDONLY)
+    except OSError:
+        return  # no lock file: nobody holds it
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        raise _locked(run_dir, os.pread(fd, 64, 0).decode("ascii", "replace").strip()) from None
+    finally:
+        os.close(fd)
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict:

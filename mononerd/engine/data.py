@@ -13,6 +13,7 @@ an epoch skips its first k batches without loading them.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -113,6 +114,8 @@ def prepare_data(
         raise DataError(
             f"data folder {root} not found (set data.root in the config or pass --data DIR)"
         )
+    from mononerd.data.kitti_format import read_split_file
+
     sets = root / "ImageSets"
     have = sorted(p.stem for p in sets.glob("*.txt")) if sets.is_dir() else []
     for split in splits:
@@ -122,6 +125,8 @@ def prepare_data(
                 f"{root}: split {split!r} not found: no {f} (splits there: "
                 f"{', '.join(have) if have else 'none; is this a KITTI-format folder?'})"
             )
+        if not read_split_file(f):
+            raise DataError(f"{f}: the split file of {split!r} is empty (no frame ids)")
     base = root / ("testing" if "test" in splits else "training")
     if not base.is_dir():
         raise DataError(f"{root}: no {base.name}/ folder (is this a KITTI-format folder?)")
@@ -131,7 +136,7 @@ def prepare_data(
 
 def _check_classes(cfg: Config, root: Path, splits: Sequence[str]) -> None:
     from mononerd.data.kitti import DEFAULT_CLASS_MAP
-    from mononerd.data.kitti_format import read_split_file
+    from mononerd.data.kitti_format import KITTI_TYPES, read_split_file
     from mononerd.eval.kitti import MIN_OVERLAPS
 
     unknown = [c for c in cfg.data.classes if c not in MIN_OVERLAPS]
@@ -145,16 +150,23 @@ def _check_classes(cfg: Config, root: Path, splits: Sequence[str]) -> None:
     if split == "test" or not label_dir.is_dir():
         return
     names: dict[str, int] = {}
+    foreign: dict[str, str] = {}  # a class name that is not KITTI's -> its first file:line
     for fid, _ in read_split_file(_split_file(root, split)):
+        path = label_dir / f"{fid}.txt"
         try:
-            with open(label_dir / f"{fid}.txt", encoding="utf-8") as f:
-                for line in f:
+            with open(path, encoding="utf-8") as f:
+                for number, line in enumerate(f, start=1):
                     tok = line.split(maxsplit=1)
                     if tok:
                         n = DEFAULT_CLASS_MAP.get(tok[0], tok[0])
                         names[n] = names.get(n, 0) + 1
+                        if tok[0] not in KITTI_TYPES and tok[0] not in foreign:
+                            foreign[tok[0]] = f"{path}:{number}"
         except (OSError, UnicodeDecodeError):
             return  # KittiDataset names missing / unreadable files
+    for name, where in foreign.items():
+        print(f"warning: {where}: class {name!r} is not a KITTI class ({', '.join(KITTI_TYPES)})"
+              f"; its objects count as none of data.classes", file=sys.stderr)  # fmt: skip
     if not any(names.get(c, 0) for c in cfg.data.classes):
         found = ", ".join(f"{k} ({v})" for k, v in sorted(names.items())) or "no objects"
         raise DataError(

@@ -177,9 +177,13 @@ def _check_data(cfg: Config, splits: list[str], dist, progress: bool) -> None:
         prepare_data(cfg, splits, progress=False, generate=False)
 
 
-def _check_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
-    from mononerd.engine.checkpoint import CheckpointError
+def _check_run_dir(run_dir: Path, resume: bool, overwrite: bool, held: bool = False) -> None:
+    """The folder fits the request (``resume``: it holds a run; else it holds none unless
+    ``overwrite``) and, unless this process ``held`` it, no other job holds it."""
+    from mononerd.engine.checkpoint import CheckpointError, check_unlocked
 
+    if not held:
+        check_unlocked(run_dir)
     last = run_dir / "last.pt"
     if resume and not last.is_file():
         raise CheckpointError(f"{last}: nothing to resume (no checkpoint in {run_dir})")
@@ -196,7 +200,7 @@ def _hold_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> int:
     output_dir(run_dir, "--out")
     fd = lock_run_dir(run_dir)
     try:
-        _check_run_dir(run_dir, resume, overwrite)
+        _check_run_dir(run_dir, resume, overwrite, held=True)
         clean_temporary_files(run_dir)
     except BaseException:
         os.close(fd)
@@ -463,8 +467,8 @@ def train(
                     bad_loss = not bool(torch.isfinite(loss.detach()).all())
                     if bad_loss and not dist.enabled:
                         terms = {k: float(v) for k, v in out.get("losses", {}).items()}
-                        raise _diverged(step + 1, f"the loss is {float(loss)} (terms: {terms})",
-                                        tc, last, saved_at)  # fmt: skip
+                        raise _diverged(step + 1, f"the loss is {float(loss.detach())} (terms: "
+                                        f"{terms})", tc, last, saved_at)  # fmt: skip
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     if tc.grad_clip is not None:
@@ -472,8 +476,8 @@ def train(
                     else:
                         gnorm = _grad_norm(params)
                     if bad_loss or not math.isfinite(gnorm):  # no step: the weights stay good
-                        raise _diverged(step + 1, f"the loss is {float(loss)}, the gradient "
-                                        f"norm {gnorm}", tc, last, saved_at)  # fmt: skip
+                        raise _diverged(step + 1, f"the loss is {float(loss.detach())}, the "
+                                        f"gradient norm {gnorm}", tc, last, saved_at)  # fmt: skip
                     optimizer.step()
                     step += 1
                     seconds = time.perf_counter() - t0

@@ -61,6 +61,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from mononerd.cli import reports_errors
 from mononerd.data.kitti_format import (
     KITTI_CLASSES,
     MAX_OCCLUSION,
@@ -449,10 +450,13 @@ def evaluate(
 
 
 def load_annos(
-    directory: str | os.PathLike, ids: Sequence[str], missing_ok: bool = False
+    directory: str | os.PathLike, ids: Sequence[str], missing_ok: bool = False,
+    require_score: bool = False,
 ) -> list[dict]:
     """Read ``directory/ID.txt`` for each id; a missing file raises
-    :class:`KittiFormatError` unless ``missing_ok`` (then the frame is empty)."""
+    :class:`KittiFormatError` unless ``missing_ok`` (then the frame is empty).
+    ``require_score``: every line needs its score (detection files); a non-finite
+    value (inf, NaN) anywhere raises naming the file and line."""
     out = []
     directory = Path(directory)
     for fid in ids:
@@ -460,7 +464,7 @@ def load_annos(
         if missing_ok and not path.exists():
             out.append(empty_anno())
         else:
-            out.append(read_label_file(path))
+            out.append(read_label_file(path, require_score))
     return out
 
 
@@ -500,7 +504,7 @@ def evaluate_dirs(
         raise KittiFormatError(split_file or label_dir, "no frames to evaluate")
     gt_annos = load_annos(label_dir, ids)
     _check_detection_files(det_dir, ids)
-    dt_annos = load_annos(det_dir, ids, missing_ok=True)
+    dt_annos = load_annos(det_dir, ids, missing_ok=True, require_score=True)
     return evaluate(gt_annos, dt_annos, classes)
 
 
@@ -571,16 +575,17 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, metavar="OUT.json", help="write the APs as JSON")
 
 
+@reports_errors("eval-kitti")
 def run_cli(args: argparse.Namespace) -> int:
+    from mononerd.fileio import atomic_write, output_dir
+
     classes = [c for c in args.classes.split(",") if c.strip()]
-    try:
-        results = evaluate_dirs(args.label_dir, args.det_dir, args.split_file, classes)
-    except (KittiFormatError, ValueError) as exc:
-        print(f"eval-kitti: error: {exc}", file=sys.stderr)
-        return 1
+    if args.json:  # before the evaluation: a path that cannot be written fails at once
+        output_dir(Path(args.json).parent, f"--json {args.json}: folder")
+        if Path(args.json).is_dir():
+            raise ValueError(f"--json {args.json}: is a folder, not a file")
+    results = evaluate_dirs(args.label_dir, args.det_dir, args.split_file, classes)
     sys.stdout.write(format_results(results))
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(results, f, indent=2)
-            f.write("\n")
+        atomic_write(args.json, json.dumps(results, indent=2) + "\n")
     return 0

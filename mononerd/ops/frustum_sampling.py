@@ -465,7 +465,27 @@ def _check_proj(op: str, proj: object, B: int, dtype, device, like: str) -> Tens
     proj = check_tensor(op, "proj", proj, 3, "[B, 3, 4]", dtype=dtype, device=device,
                         like=like)
     check_dims(op, "proj", proj, (B, 3, 4), f"[B, 3, 4] = [{B}, 3, 4]", like)
+    if B and _ext.value_checks(proj.device):
+        _check_proj_regular(op, proj)
     return proj
+
+
+SINGULAR_PROJ = 1e-10  # |det P[:, :3]| / (product of its row norms) at or below: singular
+
+
+def _check_proj_regular(op: str, proj: Tensor) -> None:
+    """Refuse a ``proj`` whose left 3x3 is singular (no frustum: rays through a pixel are
+    not defined, and the backends round such a case differently): ``|det M| <=
+    1e-10 * |m_0| |m_1| |m_2|`` for M = proj[b, :, :3] with rows m_i (the ratio is 1 for
+    orthogonal rows, 0 for singular M; one host sync)."""
+    M = proj.detach()[:, :, :3].to(torch.float64)
+    ratio = torch.linalg.det(M).abs() / torch.linalg.vector_norm(M, dim=2).prod(dim=1)
+    bad = ~(ratio > SINGULAR_PROJ)  # NaN (a zero row: 0/0) counts as singular
+    if bool(bad.any()):
+        b = int(bad.nonzero()[0, 0])
+        raise ValueError(f"{op}: proj[{b}][:, :3] must be invertible (a projection defines "
+                         f"a frustum only then), got a singular 3x3 (|det| / row norms = "
+                         f"{float(ratio[b]):.3g})")
 
 
 def _check_numbers(op: str, name: str, value: object, doc: str) -> tuple[float, float]:

@@ -597,7 +597,8 @@ def test_eval_does_not_import_torch():
 
 
 def test_command_line_end_to_end(tmp_path, capsys):
-    """``mononerd make-synthetic`` then ``mononerd eval-kitti`` of the labels against themselves."""
+    """``mononerd make-synthetic`` then ``mononerd eval-kitti`` of the labels against
+    themselves (with a score: detection lines need one)."""
     from mononerd.cli import main
 
     root = tmp_path / "synth"
@@ -607,6 +608,13 @@ def test_command_line_end_to_end(tmp_path, capsys):
     out = tmp_path / "res.json"
     split = root / "ImageSets" / "val.txt"
     ev = ["eval-kitti", "--label-dir", str(labels), "--det-dir", str(labels)]
+    assert main(ev + ["--split-file", str(split)]) == 1
+    assert "000001.txt:1: detection line without a score" in capsys.readouterr().err
+    dets = tmp_path / "det"
+    dets.mkdir()
+    for p in labels.iterdir():
+        (dets / p.name).write_text("".join(ln + " 1.0\n" for ln in p.read_text().splitlines()))
+    ev = ["eval-kitti", "--label-dir", str(labels), "--det-dir", str(dets)]
     assert main(ev + ["--split-file", str(split), "--json", str(out)]) == 0
     assert "Car AP_R40@0.70, 0.70, 0.70:" in capsys.readouterr().out
     data = json.loads(out.read_text())
