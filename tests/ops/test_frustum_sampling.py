@@ -1065,3 +1065,24 @@ def test_every_kernel_path_runs_and_matches_the_reference():
         for a, b in zip(got_g, want_g):
             assert rel(a, b) <= 1e-5, name
     assert seen == set(counts()), f"paths no case runs: {sorted(set(counts()) - seen)}"
+
+
+def test_a_projection_with_a_singular_left_3x3_is_refused():
+    """Rank-1 ``proj`` (the outside fuzzing case: B=1, C=33, D=1, features 2 x 5, image
+    (2, 20), 33 points, float64) defines no frustum: both ops refuse it, naming proj."""
+    g = torch.Generator().manual_seed(0)
+    u = torch.rand(3, 1, generator=g, dtype=torch.float64)
+    v = torch.rand(1, 4, generator=g, dtype=torch.float64)
+    singular = (u @ v)[None]  # [1, 3, 4], left 3x3 of rank 1
+    vol = torch.rand(1, 33, 1, 2, 5, generator=g, dtype=torch.float64)
+    pts = torch.rand(1, 33, 3, generator=g, dtype=torch.float64) * 10
+    grid = VoxelGrid(x=(2.0, 4.0), y=(-1.0, 1.0), z=(-1.0, 1.0), voxel_size=(1.0, 1.0, 1.0))
+    good = torch.tensor([[[20.0, 0, 10, 0], [0, 20, 1, 0], [0, 0, 1, 0]]], dtype=torch.float64)
+    for backend in ("torch",) + (("cpp",) if backends()["cpp"] else ()):
+        with pytest.raises(ValueError, match=r"sample_frustum: proj\[0\]\[:, :3\] must be "
+                                             r"invertible"):
+            sample_frustum(vol, pts, singular, (2, 20), (1.0, 10.0), backend=backend)
+        with pytest.raises(ValueError, match=r"frustum_to_voxel: proj\[0\]\[:, :3\] must be "
+                                             r"invertible"):
+            frustum_to_voxel(vol, singular, (2, 20), (1.0, 10.0), grid, backend=backend)
+        sample_frustum(vol, pts, good, (2, 20), (1.0, 10.0), backend=backend)  # fine
