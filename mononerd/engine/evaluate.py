@@ -29,7 +29,13 @@ import torch
 
 from mononerd.cli import reports_errors
 from mononerd.config import Config, load_config
-from mononerd.engine.model import default_device, load_trained_model, resolve_device
+from mononerd.engine.model import (
+    check_input_size,
+    default_device,
+    input_minimum,
+    load_trained_model,
+    resolve_device,
+)
 from mononerd.fileio import atomic_write, output_dir
 
 __all__ = ["configure_parser", "default_device", "evaluate_checkpoint", "evaluate_model",
@@ -87,11 +93,13 @@ def evaluate_model(
     np_state, py_state = np.random.get_state(), random.getstate()
     t0 = time.perf_counter()
     devices = [torch.device(device).index or 0] if str(device).startswith("cuda") else []
+    minimum = input_minimum(model)
     with torch.random.fork_rng(devices=devices), torch.no_grad():
         model.eval()
         try:
             for batch in tqdm(loader, desc=f"eval {split}", unit="batch", disable=not progress,
                               leave=False):  # fmt: skip
+                check_input_size(minimum, batch)
                 out = model(to_device(batch, device))
                 for i, fid in enumerate(batch["frame_id"]):
                     lines = [str(line) for line in out["detections"][i]["kitti_lines"]]

@@ -43,7 +43,9 @@ def sample_from_files(image: str | Path, calib: str | Path, cfg: Config,
 def predict(model: torch.nn.Module, batch: dict, device="cpu") -> dict:
     """The model's eval-mode output on a collated batch (RNG states untouched)."""
     from mononerd.engine.data import to_device
+    from mononerd.engine.model import check_input_size, input_minimum
 
+    check_input_size(input_minimum(model), batch)
     was = model.training
     with torch.random.fork_rng(devices=[]), torch.no_grad():
         model.eval()

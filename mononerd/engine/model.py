@@ -109,3 +109,35 @@ def load_trained_model(
     model = build_model(cfg, model_factory)
     load_weights(model, state["model"], Path(ckpt))
     return model.to(device), cfg, state
+
+
+def input_minimum(model: torch.nn.Module) -> Optional[tuple[int, int]]:
+    """The smallest network input (H, W) ``model`` accepts, or None when it has no limit
+    known here. MonoNeRD's neck average-pools its stride-``s`` (4) features with each
+    ``k_h x k_w`` of ``model.backbone.spp_pools``; a pool needs ``ceil(H / s) >= k_h``,
+    i.e. ``H >= s (k_h - 1) + 1`` (likewise W)."""
+    need = None
+    for m in model.modules():
+        spp, stride = getattr(m, "spp", None), getattr(m, "stride", None)
+        if not isinstance(spp, torch.nn.ModuleList) or not isinstance(stride, int):
+            continue
+        for branch in spp.modules():
+            if isinstance(branch, torch.nn.AvgPool2d):
+                kh, kw = torch.nn.modules.utils._pair(branch.kernel_size)
+                h, w = stride * (kh - 1) + 1, stride * (kw - 1) + 1
+                need = (h, w) if need is None else (max(need[0], h), max(need[1], w))
+    return need
+
+
+def check_input_size(minimum: Optional[tuple[int, int]], batch: dict) -> None:
+    """Raise ``ValueError`` naming the frames when ``batch["image"]`` is smaller than
+    ``minimum`` (:func:`input_minimum`)."""
+    if minimum is None:
+        return
+    H, W = batch["image"].shape[-2:]
+    if H < minimum[0] or W < minimum[1]:
+        ids = ", ".join(batch.get("frame_id", [])[:4])
+        raise ValueError(
+            f"frame {ids}: the network input is {H} x {W} pixels (the image after data.scale, "
+            f"crop and padding) but the model needs at least {minimum[0]} x {minimum[1]} "
+            f"(model.backbone.spp_pools at stride 4): use larger images or a larger data.scale")

@@ -287,7 +287,14 @@ def train(
     )
     from mononerd.engine.distributed import init_distributed
     from mononerd.engine.evaluate import evaluate_model
-    from mononerd.engine.model import build_model, build_teacher, resolve_device, seed_everything
+    from mononerd.engine.model import (
+        build_model,
+        build_teacher,
+        check_input_size,
+        input_minimum,
+        resolve_device,
+        seed_everything,
+    )
     from mononerd.engine.schedule import LRSchedule
     from mononerd.eval.kitti import format_results
 
@@ -337,6 +344,7 @@ def train(
             teacher = build_teacher(cfg, teacher_factory, dev)
         model = build_model(cfg, model_factory, tc.seed, teacher=teacher).to(dev)
         params = [p for p in model.parameters() if p.requires_grad]
+        minimum = input_minimum(model)
         optimizer = torch.optim.AdamW(params, lr=tc.lr, betas=tuple(tc.betas),
                                       weight_decay=tc.weight_decay)  # fmt: skip
         schedule = LRSchedule(optimizer, tc, spe)
@@ -454,6 +462,7 @@ def train(
                 for batch in loader:
                     t0 = time.perf_counter()
                     lr = schedule.set_step(step)
+                    check_input_size(minimum, batch)
                     try:
                         out = net(to_device(batch, dev))
                     except ValueError as exc:  # an op refusing inf/NaN inputs

@@ -326,3 +326,24 @@ def test_argument_checks_of_train(tiny_cfg, tmp_path, capsys):
                 progress=False, evaluate=False)  # fmt: skip
     assert res["step"] == 2
     assert "--workers 2 ignored" in capsys.readouterr().err
+
+
+def test_an_image_smaller_than_the_network_allows(tmp_path, capsys, synth_root):
+    """The real detector (shipped synthetic config: SPP pools up to 16 x 16 at stride 4)
+    on a 40 x 120 image read at scale 0.25: the minimum size, not an avg_pool2d traceback."""
+    import numpy as np
+    from PIL import Image
+
+    from mononerd.config import config_to_dict, load_config
+    from mononerd.engine.model import build_model
+
+    cfg = load_config("synthetic")
+    save_checkpoint({"model": build_model(cfg).state_dict(), "config": config_to_dict(cfg)},
+                    tmp_path / "real.pt")  # fmt: skip
+    Image.fromarray(np.full((40, 120, 3), 128, np.uint8)).save(tmp_path / "small.png")
+    rc = main(["infer", "--ckpt", str(tmp_path / "real.pt"), "--image", str(tmp_path / "small.png"),
+               "--calib", str(synth_root / "training" / "calib" / "000000.txt"), "--out",
+               str(tmp_path / "inf"), "--no-pictures"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 1 and "frame small: the network input is 32 x 32 pixels" in err
+    assert "needs at least 61 x 61" in err and "Traceback" not in err
