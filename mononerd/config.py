@@ -40,6 +40,7 @@ __all__ = [
     "SyntheticDataConfig",
     "TrainConfig",
     "VoxelConfig",
+    "config_diff",
     "config_dir",
     "config_to_dict",
     "load_config",
@@ -524,6 +525,17 @@ def config_to_dict(cfg: Any) -> Any:
     if isinstance(cfg, (list, tuple)):
         return [config_to_dict(v) for v in cfg]
     return cfg
+
+
+def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """The dotted keys (sorted) whose values differ between two :func:`config_to_dict`
+    dicts; a key present in one only counts as differing."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += config_diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [] if a == b else [prefix]
 
 
 def config_from_dict(data: dict, file: str = "<dict>") -> Config:

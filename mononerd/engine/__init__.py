@@ -2,8 +2,9 @@
 
 - :func:`train` (:mod:`~mononerd.engine.trainer`): the training loop, checkpoints,
   resume, logs, DDP under ``torchrun``;
-- :func:`evaluate_model`, :func:`evaluate_checkpoint`, :func:`load_trained_model`
-  (:mod:`~mononerd.engine.evaluate`): KITTI APs and the rendered-depth error;
+- :func:`evaluate_model`, :func:`evaluate_checkpoint` (:mod:`~mononerd.engine.evaluate`):
+  KITTI APs and the rendered-depth error; :func:`load_trained_model`
+  (:mod:`~mononerd.engine.model`);
 - :func:`infer_frames`, :func:`sample_from_files` (:mod:`~mononerd.engine.infer`)
   and :func:`save_frame_pictures` (:mod:`~mononerd.engine.pictures`);
 - :func:`run_demo` (:mod:`~mononerd.engine.demo`);
@@ -23,7 +24,7 @@ _EXPORTS = {
     "train": "mononerd.engine.trainer",
     "evaluate_model": "mononerd.engine.evaluate",
     "evaluate_checkpoint": "mononerd.engine.evaluate",
-    "load_trained_model": "mononerd.engine.evaluate",
+    "load_trained_model": "mononerd.engine.model",
     "infer_frames": "mononerd.engine.infer",
     "sample_from_files": "mononerd.engine.infer",
     "save_frame_pictures": "mononerd.engine.pictures",

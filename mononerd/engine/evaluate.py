@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from mononerd.cli import reports_errors
-from mononerd.config import Config, load_config
+from mononerd.config import Config, config_diff, config_to_dict, load_config
 from mononerd.engine.model import (
     check_input_size,
     default_device,
@@ -158,10 +158,7 @@ def evaluate_checkpoint(
 
     device = resolve_device(device)
     model, cfg, state = load_trained_model(ckpt, cfg, device, model_factory)
-    from mononerd.config import config_to_dict
-    from mononerd.engine.trainer import _diff_keys
-
-    diff = [k for k in _diff_keys(config_to_dict(cfg), state.get("config", {}))
+    diff = [k for k in config_diff(config_to_dict(cfg), state.get("config", {}))
             if not k.startswith("train.") and k != "data.root"]  # fmt: skip
     if diff:
         print(f"eval: the config differs from the checkpoint's in {', '.join(diff)}",

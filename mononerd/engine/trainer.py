@@ -60,9 +60,47 @@ from pathlib import Path
 from typing import Any, Callable, Optional, Union
 
 import torch
+from tqdm import tqdm
 
 from mononerd.cli import CommandError, Interrupted, reports_errors
-from mononerd.config import Config, config_to_dict, load_config
+from mononerd.config import Config, config_diff, config_to_dict, load_config
+from mononerd.data.kitti import collate_kitti
+from mononerd.engine.checkpoint import (
+    CheckpointError,
+    check_unlocked,
+    clean_temporary_files,
+    copy_checkpoint,
+    get_rng_state,
+    load_checkpoint,
+    load_weights,
+    lock_run_dir,
+    non_finite,
+    prune_checkpoints,
+    require,
+    save_checkpoint,
+    set_rng_state,
+)
+from mononerd.engine.data import (
+    DataError,
+    build_dataset,
+    epoch_batches,
+    order_generator,
+    prepare_data,
+    seed_worker,
+    to_device,
+)
+from mononerd.engine.distributed import init_distributed
+from mononerd.engine.evaluate import evaluate_model
+from mononerd.engine.model import (
+    build_model,
+    build_teacher,
+    check_input_size,
+    input_minimum,
+    resolve_device,
+    seed_everything,
+)
+from mononerd.engine.schedule import LRSchedule
+from mononerd.eval.kitti import format_results
 from mononerd.fileio import atomic_write, output_dir, write_error
 
 __all__ = ["TrainingDiverged", "configure_parser", "run_cli", "train"]
@@ -129,15 +167,6 @@ class RunLog:
             self.tb.close()
 
 
-def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            out += _diff_keys(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
-        return out
-    return [] if a == b else [prefix]
-
-
 def _grad_norm(params: list[torch.Tensor]) -> float:
     grads = [p.grad.detach() for p in params if p.grad is not None]
     if not grads:
@@ -170,8 +199,6 @@ def _on_main(dist, fn: Callable[[], Any], error: type = CommandError) -> Any:
 def _check_data(cfg: Config, splits: list[str], dist, progress: bool) -> None:
     """prepare_data on rank 0 (it may generate the synthetic set), then on the others;
     an error on rank 0 is raised on every rank."""
-    from mononerd.engine.data import DataError, prepare_data
-
     _on_main(dist, lambda: prepare_data(cfg, splits, progress=progress), DataError)
     if not dist.is_main:
         prepare_data(cfg, splits, progress=False, generate=False)
@@ -180,8 +207,6 @@ def _check_data(cfg: Config, splits: list[str], dist, progress: bool) -> None:
 def _check_run_dir(run_dir: Path, resume: bool, overwrite: bool, held: bool = False) -> None:
     """The folder fits the request (``resume``: it holds a run; else it holds none unless
     ``overwrite``) and, unless this process ``held`` it, no other job holds it."""
-    from mononerd.engine.checkpoint import CheckpointError, check_unlocked
-
     if not held:
         check_unlocked(run_dir)
     last = run_dir / "last.pt"
@@ -195,8 +220,6 @@ def _check_run_dir(run_dir: Path, resume: bool, overwrite: bool, held: bool = Fa
 def _hold_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> int:
     """Create and lock ``run_dir`` (checked again under the lock), remove the temporary
     files of killed saves; returns the lock's file descriptor."""
-    from mononerd.engine.checkpoint import clean_temporary_files, lock_run_dir
-
     output_dir(run_dir, "--out")
     fd = lock_run_dir(run_dir)
     try:
@@ -263,53 +286,11 @@ def train(
     (or ``"module:name"``), the LiDAR teacher of feature imitation
     (``model.loss.imitation > 0``; :func:`mononerd.engine.model.build_teacher`).
     """
-    from tqdm import tqdm
-
-    from mononerd.data.kitti import collate_kitti
-    from mononerd.engine.checkpoint import (
-        CheckpointError,
-        copy_checkpoint,
-        get_rng_state,
-        load_checkpoint,
-        load_weights,
-        non_finite,
-        prune_checkpoints,
-        require,
-        save_checkpoint,
-        set_rng_state,
-    )
-    from mononerd.engine.data import (
-        build_dataset,
-        epoch_batches,
-        order_generator,
-        seed_worker,
-        to_device,
-    )
-    from mononerd.engine.distributed import init_distributed
-    from mononerd.engine.evaluate import evaluate_model
-    from mononerd.engine.model import (
-        build_model,
-        build_teacher,
-        check_input_size,
-        input_minimum,
-        resolve_device,
-        seed_everything,
-    )
-    from mononerd.engine.schedule import LRSchedule
-    from mononerd.eval.kitti import format_results
-
     tc = cfg.train
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / cfg.name
     workers = tc.workers if workers is None else workers
-    if max_steps is not None and max_steps < 0:
-        raise ValueError("max_steps must be >= 0")
-    if tc.epochs < 1:
-        raise ValueError(f"train.epochs must be >= 1 (--epochs), got {tc.epochs}")
-    if workers < 0:
-        raise ValueError(f"train.workers must be >= 0 (--workers), got {workers}")
-    last = run_dir / "last.pt"
+    _check_arguments(tc, max_steps, workers)
     _check_run_dir(run_dir, resume, overwrite)
-
     dist = init_distributed(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     prev_det = torch.are_deterministic_algorithms_enabled()
     prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
@@ -317,225 +298,17 @@ def train(
     try:
         dev = resolve_device(device, dist.local_rank)
         lock = _on_main(dist, lambda: _hold_run_dir(run_dir, resume, overwrite))
-        if cfg.data.cache and workers:
-            if dist.is_main:
-                print(f"data.cache keeps the samples in this process: --workers {workers} "
-                      f"ignored, loading in the main process", file=sys.stderr)  # fmt: skip
-            workers = 0  # the in-memory cache lives in this process
         if deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
-        splits = [cfg.data.train_split] + ([cfg.data.val_split] if evaluate else [])
-        _check_data(cfg, splits, dist, progress)
-        train_ds = build_dataset(cfg, cfg.data.train_split, training=True)
-        val_ds = build_dataset(cfg, cfg.data.val_split) if evaluate and dist.is_main else None
-        if len(train_ds) == 0:
-            raise ValueError(f"split {cfg.data.train_split!r} of {cfg.data.root} is empty")
-        n, B, W = len(train_ds), tc.batch_size, dist.world_size
-        spe = len(epoch_batches(n, B, order_generator(0, 0), 0, W))  # ceil(ceil(n/W)/B)
-        total = tc.epochs * spe
-        stop = total if max_steps is None else min(total, max_steps)
-
-        teacher = None
-        if cfg.model.loss.imitation:
-            if teacher_factory is None:
-                raise ValueError("model.loss.imitation > 0 needs a LiDAR teacher: pass "
-                                 "--teacher MODULE:NAME (a factory cfg -> nn.Module)")
-            seed_everything(tc.seed)
-            teacher = build_teacher(cfg, teacher_factory, dev)
-        model = build_model(cfg, model_factory, tc.seed, teacher=teacher).to(dev)
-        params = [p for p in model.parameters() if p.requires_grad]
-        minimum = input_minimum(model)
-        optimizer = torch.optim.AdamW(params, lr=tc.lr, betas=tuple(tc.betas),
-                                      weight_decay=tc.weight_decay)  # fmt: skip
-        schedule = LRSchedule(optimizer, tc, spe)
-        seed_everything(tc.seed + dist.rank)
-        step = 0
-        saved_at: Optional[int] = None  # the step last.pt holds (None: none written)
+        run = _Run(cfg, run_dir, dist, dev, _loader_workers(cfg, workers, dist), progress)
+        _setup_data(run, evaluate, max_steps)
+        _setup_model(run, model_factory, teacher_factory)
         if resume:
-            state = load_checkpoint(last, map_location="cpu")
-            require(state, ["optimizer", "scheduler", "step", "rng", "config"], last, "resume")
-            diff = _diff_keys(config_to_dict(cfg), state["config"])
-            model_diff = [k for k in diff if k.startswith("model.")]
-            if model_diff:
-                raise ValueError(f"{last}: the config's model differs from the checkpoint's "
-                                 f"({', '.join(model_diff)})")  # fmt: skip
-            if diff and dist.is_main:
-                print(f"resume: config differs from the checkpoint's in {', '.join(diff)}",
-                      file=sys.stderr)  # fmt: skip
-            load_weights(model, state["model"], last)
-            try:
-                optimizer.load_state_dict(state["optimizer"])
-                schedule.load_state_dict(state["scheduler"])
-            except (ValueError, KeyError, RuntimeError) as exc:
-                raise CheckpointError(f"{last}: its optimizer state does not fit the model's "
-                                      f"parameters ({exc})") from None  # fmt: skip
-            step = saved_at = int(state["step"])
-            ranks = state["rng"]["ranks"]
-            if len(ranks) == W:
-                set_rng_state(ranks[dist.rank])
-            else:
-                if dist.is_main:
-                    print(f"resume: {len(ranks)} process(es) saved the RNG states, {W} run now; "
-                          f"reseeding", file=sys.stderr)  # fmt: skip
-                seed_everything(tc.seed + dist.rank + 1000003 * step)
-        net = model
-        if dist.enabled:
-            from torch.nn.parallel import DistributedDataParallel as DDP
-
-            net = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None,
-                      find_unused_parameters=True)  # fmt: skip
-
-        log = None
-        if dist.is_main:
-            if not resume:
-                for p in run_dir.glob("epoch_*.pt"):
-                    p.unlink()
-            else:  # a kill between last.pt and its epoch_N.pt lost the latter
-                done, rest = divmod(step, spe)
-                every = tc.checkpoint_every
-                epoch_file = run_dir / f"epoch_{done}.pt"
-                lost = rest == 0 and done and every > 0 and done % every == 0
-                if lost and not epoch_file.is_file():
-                    copy_checkpoint(last, epoch_file)
-                    prune_checkpoints(run_dir, tc.keep_checkpoints)
-            log = RunLog(run_dir, step if resume else None, tensorboard)
-        result: dict[str, Any] = {"run_dir": str(run_dir), "steps_per_epoch": spe,
-                                  "total_steps": total, "eval": None, "interrupted": False,
-                                  "checkpoint": str(last)}  # fmt: skip
-        order_state: dict[str, Any] = {}
-
-        def checkpoint(epoch_file: Optional[int] = None) -> None:
-            nonlocal saved_at
-            bad = non_finite({"model": model.state_dict(),
-                              "optimizer": optimizer.state_dict()["state"]})  # fmt: skip
-            if bad:
-                raise _diverged(step, f"non-finite values in {', '.join(bad[:3])}", tc, last,
-                                saved_at)  # fmt: skip
-            rng = dist.gather(get_rng_state())
-            if not dist.is_main:
-                return
-            state = {
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "scheduler": schedule.state_dict(),
-                "step": step,
-                "epoch": step // spe,
-                "rng": {"ranks": rng, "data_order": dict(order_state)},
-                "config": config_to_dict(cfg),
-                "world_size": W,
-            }
-            save_checkpoint(state, last)
-            saved_at = step
-            if epoch_file is not None:
-                copy_checkpoint(last, run_dir / f"epoch_{epoch_file}.pt")
-                prune_checkpoints(run_dir, tc.keep_checkpoints)
-
-        def run_eval() -> None:
-            if dist.is_main:
-                res = evaluate_model(model, cfg, cfg.data.val_split, run_dir / "eval", dev,
-                                     workers=workers, progress=progress, dataset=val_ds,
-                                     checkpoint=str(last))  # fmt: skip
-                result["eval"] = res
-                log.write({"eval": res["kitti"], "depth_mae": res["depth_mae"], "step": step,
-                           "epoch": step // spe})  # fmt: skip
-            dist.barrier()
-
-        bar = tqdm(total=stop, initial=min(step, stop), desc=f"train {cfg.name}", unit="step",
-                   disable=not (progress and dist.is_main), dynamic_ncols=True)  # fmt: skip
-        ema = None
-        eval_seconds = 0.0
-        t_loop = time.perf_counter()
-        evaluated_at = epoch_saved_at = None
-        try:
-            while step < stop:
-                epoch, skip = divmod(step, spe)
-                gen = order_generator(tc.seed, epoch)
-                order_state = {"seed": tc.seed, "epoch": epoch, "generator": gen.get_state()}
-                batches = epoch_batches(n, B, gen, dist.rank, W)
-                todo = batches[skip : skip + (stop - step)]
-                loader = torch.utils.data.DataLoader(
-                    train_ds, batch_sampler=todo, collate_fn=collate_kitti, num_workers=workers,
-                    worker_init_fn=seed_worker, pin_memory=dev.type == "cuda",
-                    generator=torch.Generator().manual_seed(tc.seed * 1000 + epoch),
-                )  # fmt: skip
-                net.train()
-                for batch in loader:
-                    t0 = time.perf_counter()
-                    lr = schedule.set_step(step)
-                    check_input_size(minimum, batch)
-                    try:
-                        out = net(to_device(batch, dev))
-                    except ValueError as exc:  # an op refusing inf/NaN inputs
-                        if "finite" not in str(exc):
-                            raise
-                        raise _diverged(step + 1, f"the forward pass met non-finite values "
-                                        f"({exc})", tc, last, saved_at) from None  # fmt: skip
-                    loss = out["loss"]
-                    # one host sync (as the log's float(loss)); under DDP the non-finite
-                    # gradients of one rank reach every rank, so all stop at the check below
-                    bad_loss = not bool(torch.isfinite(loss.detach()).all())
-                    if bad_loss and not dist.enabled:
-                        terms = {k: float(v) for k, v in out.get("losses", {}).items()}
-                        raise _diverged(step + 1, f"the loss is {float(loss.detach())} (terms: "
-                                        f"{terms})", tc, last, saved_at)  # fmt: skip
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if tc.grad_clip is not None:
-                        gnorm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
-                    else:
-                        gnorm = _grad_norm(params)
-                    if bad_loss or not math.isfinite(gnorm):  # no step: the weights stay good
-                        raise _diverged(step + 1, f"the loss is {float(loss.detach())}, the "
-                                        f"gradient norm {gnorm}", tc, last, saved_at)  # fmt: skip
-                    optimizer.step()
-                    step += 1
-                    seconds = time.perf_counter() - t0
-                    if step % max(1, tc.log_every) == 0 or step == stop:
-                        vals = {"loss": float(loss.detach())}
-                        vals.update({k: float(v) for k, v in out.get("losses", {}).items()})
-                        vals = dist.mean(vals)
-                        if dist.is_main:
-                            rec = {"step": step, "epoch": epoch, "lr": lr, **vals,
-                                   "grad_norm": gnorm, "seconds": seconds}  # fmt: skip
-                            log.write(rec)
-                        ema = vals["loss"] if ema is None else 0.9 * ema + 0.1 * vals["loss"]
-                        bar.set_postfix(loss=f"{ema:.4f}", lr=f"{lr:.2e}", refresh=False)
-                    bar.update()
-                if step % spe == 0:  # an epoch completed
-                    done = step // spe
-                    every = tc.checkpoint_every
-                    checkpoint(done if every > 0 and done % every == 0 else None)
-                    epoch_saved_at = step
-                    if evaluate and tc.eval_every > 0 and done % tc.eval_every == 0:
-                        t_eval = time.perf_counter()
-                        run_eval()
-                        eval_seconds += time.perf_counter() - t_eval
-                        evaluated_at = step
-        except KeyboardInterrupt as exc:
-            result["interrupted"] = True
-            bar.close()
-            _save_interrupted(exc, checkpoint, step, last, lambda: saved_at, dist.is_main)
-            raise
-        finally:
-            bar.close()
-            if log is not None and result["interrupted"]:
-                log.close()
-        if epoch_saved_at != step:
-            checkpoint()
-        train_seconds = time.perf_counter() - t_loop - eval_seconds
-        if evaluate and evaluated_at != step:
-            run_eval()
-        if dist.is_main and result["eval"] is not None:
-            res = result["eval"]
-            if res["kitti"] is not None:
-                sys.stdout.write(format_results(res["kitti"]))
-            if res["depth_mae"] is not None:
-                print(f"depth MAE (rendered vs LiDAR, {cfg.data.val_split}): "
-                      f"{res['depth_mae']:.3f} m")  # fmt: skip
-        if log is not None:
-            log.close()
-        result.update(step=step, epoch=step // spe, seconds=train_seconds)
-        return result
+            _resume(run)
+        _wrap_ddp(run)
+        _setup_folder(run, resume, tensorboard)
+        _fit(run, evaluate)
+        return _finish(run, evaluate)
     finally:
         torch.use_deterministic_algorithms(prev_det, warn_only=prev_warn)
         if lock is not None:
@@ -543,21 +316,322 @@ def train(
         dist.close()
 
 
-def _save_interrupted(exc: KeyboardInterrupt, checkpoint: Callable[[], None], step: int,
-                      last: Path, saved_at: Callable[[], Optional[int]], main: bool) -> None:
-    """The save of a Ctrl-C / SIGTERM: ``last.pt`` at ``step``; a second interrupt
+class _Run:
+    """One training run: the data, the model and its optimizer, the global ``step``,
+    the run folder and its log (rank 0); :meth:`checkpoint` and :meth:`evaluate`
+    write ``last.pt`` / ``epoch_N.pt`` and the evaluation. Built by :func:`train`."""
+
+    def __init__(self, cfg: Config, run_dir: Path, dist, dev: torch.device, workers: int,
+                 progress: bool):  # fmt: skip
+        self.cfg, self.tc, self.dist, self.dev = cfg, cfg.train, dist, dev
+        self.run_dir, self.last = run_dir, run_dir / "last.pt"
+        self.workers, self.progress = workers, progress
+        self.step = 0
+        self.saved_at: Optional[int] = None  # the step last.pt holds (None: none written)
+        self.order_state: dict[str, Any] = {}  # the data order of the current epoch
+        self.log: Optional[RunLog] = None
+        self.result: dict[str, Any] = {}
+        self.ema: Optional[float] = None  # the running loss of the bar
+        self.eval_seconds = 0.0
+        self.evaluated_at: Optional[int] = None
+        self.epoch_saved_at: Optional[int] = None
+
+    def diverged(self, step: int, what: str) -> TrainingDiverged:
+        return _diverged(step, what, self.tc, self.last, self.saved_at)
+
+    def checkpoint(self, epoch_file: Optional[int] = None) -> None:
+        """``last.pt`` at the current step (and ``epoch_<epoch_file>.pt``); every rank
+        checks that the weights and optimizer moments are finite first."""
+        bad = non_finite({"model": self.model.state_dict(),
+                          "optimizer": self.optimizer.state_dict()["state"]})  # fmt: skip
+        if bad:
+            raise self.diverged(self.step, f"non-finite values in {', '.join(bad[:3])}")
+        rng = self.dist.gather(get_rng_state())
+        if not self.dist.is_main:
+            return
+        state = {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.schedule.state_dict(),
+            "step": self.step,
+            "epoch": self.step // self.spe,
+            "rng": {"ranks": rng, "data_order": dict(self.order_state)},
+            "config": config_to_dict(self.cfg),
+            "world_size": self.dist.world_size,
+        }
+        save_checkpoint(state, self.last)
+        self.saved_at = self.step
+        if epoch_file is not None:
+            copy_checkpoint(self.last, self.run_dir / f"epoch_{epoch_file}.pt")
+            prune_checkpoints(self.run_dir, self.tc.keep_checkpoints)
+
+    def evaluate(self) -> None:
+        """Evaluate on the val split (rank 0) into ``RUN_DIR/eval`` and log it."""
+        if self.dist.is_main:
+            res = evaluate_model(self.model, self.cfg, self.cfg.data.val_split,
+                                 self.run_dir / "eval", self.dev, workers=self.workers,
+                                 progress=self.progress, dataset=self.val_ds,
+                                 checkpoint=str(self.last))  # fmt: skip
+            self.result["eval"] = res
+            self.log.write({"eval": res["kitti"], "depth_mae": res["depth_mae"],
+                            "step": self.step, "epoch": self.step // self.spe})  # fmt: skip
+        self.dist.barrier()
+
+
+def _check_arguments(tc, max_steps: Optional[int], workers: int) -> None:
+    if max_steps is not None and max_steps < 0:
+        raise ValueError("max_steps must be >= 0")
+    if tc.epochs < 1:
+        raise ValueError(f"train.epochs must be >= 1 (--epochs), got {tc.epochs}")
+    if workers < 0:
+        raise ValueError(f"train.workers must be >= 0 (--workers), got {workers}")
+
+
+def _loader_workers(cfg: Config, workers: int, dist) -> int:
+    """``workers``, or 0 (said on stderr) with ``data.cache``: the cache lives in this process."""
+    if cfg.data.cache and workers:
+        if dist.is_main:
+            print(f"data.cache keeps the samples in this process: --workers {workers} "
+                  f"ignored, loading in the main process", file=sys.stderr)  # fmt: skip
+        return 0
+    return workers
+
+
+def _setup_data(run: _Run, evaluate: bool, max_steps: Optional[int]) -> None:
+    """Check the data, build the datasets; the steps per epoch, in all, and where to stop."""
+    cfg = run.cfg
+    splits = [cfg.data.train_split] + ([cfg.data.val_split] if evaluate else [])
+    _check_data(cfg, splits, run.dist, run.progress)
+    run.train_ds = build_dataset(cfg, cfg.data.train_split, training=True)
+    run.val_ds = build_dataset(cfg, cfg.data.val_split) if evaluate and run.dist.is_main else None
+    if len(run.train_ds) == 0:
+        raise ValueError(f"split {cfg.data.train_split!r} of {cfg.data.root} is empty")
+    n, B, W = len(run.train_ds), run.tc.batch_size, run.dist.world_size
+    run.spe = len(epoch_batches(n, B, order_generator(0, 0), 0, W))  # ceil(ceil(n/W)/B)
+    run.total = run.tc.epochs * run.spe
+    run.stop = run.total if max_steps is None else min(run.total, max_steps)
+
+
+def _setup_model(run: _Run, model_factory, teacher_factory) -> None:
+    """The (teacher and) model from ``cfg.train.seed``, AdamW, the schedule; then every
+    rank's RNGs seeded with ``seed + rank``."""
+    cfg, tc, dev = run.cfg, run.tc, run.dev
+    teacher = None
+    if cfg.model.loss.imitation:
+        if teacher_factory is None:
+            raise ValueError("model.loss.imitation > 0 needs a LiDAR teacher: pass "
+                             "--teacher MODULE:NAME (a factory cfg -> nn.Module)")
+        seed_everything(tc.seed)
+        teacher = build_teacher(cfg, teacher_factory, dev)
+    run.model = build_model(cfg, model_factory, tc.seed, teacher=teacher).to(dev)
+    run.params = [p for p in run.model.parameters() if p.requires_grad]
+    run.minimum = input_minimum(run.model)
+    run.optimizer = torch.optim.AdamW(run.params, lr=tc.lr, betas=tuple(tc.betas),
+                                      weight_decay=tc.weight_decay)  # fmt: skip
+    run.schedule = LRSchedule(run.optimizer, tc, run.spe)
+    seed_everything(tc.seed + run.dist.rank)
+
+
+def _wrap_ddp(run: _Run) -> None:
+    """``run.net``: the model, or its DDP wrapper under torchrun (it broadcasts rank 0's
+    weights)."""
+    run.net = run.model
+    if run.dist.enabled:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        run.net = DDP(run.model, device_ids=[run.dev.index] if run.dev.type == "cuda" else None,
+                      find_unused_parameters=True)  # fmt: skip
+
+
+def _resume(run: _Run) -> None:
+    """Weights, optimizer, schedule, step and RNG states from ``last.pt``."""
+    last, dist = run.last, run.dist
+    state = load_checkpoint(last, map_location="cpu")
+    require(state, ["optimizer", "scheduler", "step", "rng", "config"], last, "resume")
+    diff = config_diff(config_to_dict(run.cfg), state["config"])
+    model_diff = [k for k in diff if k.startswith("model.")]
+    if model_diff:
+        raise ValueError(f"{last}: the config's model differs from the checkpoint's "
+                         f"({', '.join(model_diff)})")  # fmt: skip
+    if diff and dist.is_main:
+        print(f"resume: config differs from the checkpoint's in {', '.join(diff)}",
+              file=sys.stderr)  # fmt: skip
+    load_weights(run.model, state["model"], last)
+    try:
+        run.optimizer.load_state_dict(state["optimizer"])
+        run.schedule.load_state_dict(state["scheduler"])
+    except (ValueError, KeyError, RuntimeError) as exc:
+        raise CheckpointError(f"{last}: its optimizer state does not fit the model's "
+                              f"parameters ({exc})") from None  # fmt: skip
+    run.step = run.saved_at = int(state["step"])
+    ranks = state["rng"]["ranks"]
+    if len(ranks) == dist.world_size:
+        set_rng_state(ranks[dist.rank])
+    else:
+        if dist.is_main:
+            print(f"resume: {len(ranks)} process(es) saved the RNG states, {dist.world_size} "
+                  f"run now; reseeding", file=sys.stderr)  # fmt: skip
+        seed_everything(run.tc.seed + dist.rank + 1000003 * run.step)
+
+
+def _setup_folder(run: _Run, resume: bool, tensorboard: bool) -> None:
+    """Rank 0: a fresh run drops old ``epoch_N.pt``; a resumed one writes the
+    ``epoch_N.pt`` of ``last.pt`` that a kill lost; then the log."""
+    run.result = {"run_dir": str(run.run_dir), "steps_per_epoch": run.spe,
+                  "total_steps": run.total, "eval": None, "interrupted": False,
+                  "checkpoint": str(run.last)}  # fmt: skip
+    if not run.dist.is_main:
+        return
+    if not resume:
+        for p in run.run_dir.glob("epoch_*.pt"):
+            p.unlink()
+    else:
+        done, rest = divmod(run.step, run.spe)
+        every = run.tc.checkpoint_every
+        epoch_file = run.run_dir / f"epoch_{done}.pt"
+        if rest == 0 and done and every > 0 and done % every == 0 and not epoch_file.is_file():
+            copy_checkpoint(run.last, epoch_file)
+            prune_checkpoints(run.run_dir, run.tc.keep_checkpoints)
+    run.log = RunLog(run.run_dir, run.step if resume else None, tensorboard)
+
+
+def _epoch_loader(run: _Run, epoch: int, skip: int) -> torch.utils.data.DataLoader:
+    """The batches of ``epoch`` from its ``skip``-th on, up to the stop step."""
+    tc = run.tc
+    gen = order_generator(tc.seed, epoch)
+    run.order_state = {"seed": tc.seed, "epoch": epoch, "generator": gen.get_state()}
+    batches = epoch_batches(len(run.train_ds), tc.batch_size, gen, run.dist.rank,
+                            run.dist.world_size)  # fmt: skip
+    todo = batches[skip : skip + (run.stop - run.step)]
+    return torch.utils.data.DataLoader(
+        run.train_ds, batch_sampler=todo, collate_fn=collate_kitti, num_workers=run.workers,
+        worker_init_fn=seed_worker, pin_memory=run.dev.type == "cuda",
+        generator=torch.Generator().manual_seed(tc.seed * 1000 + epoch),
+    )  # fmt: skip
+
+
+def _fit(run: _Run, evaluate: bool) -> None:
+    """The loop: the epochs' batches from the current step to the stop step, the epoch
+    ends; Ctrl-C / SIGTERM save ``last.pt`` (:func:`_save_interrupted`) and re-raise."""
+    bar = tqdm(total=run.stop, initial=min(run.step, run.stop), desc=f"train {run.cfg.name}",
+               unit="step", disable=not (run.progress and run.dist.is_main),
+               dynamic_ncols=True)  # fmt: skip
+    run.t_loop = time.perf_counter()
+    try:
+        while run.step < run.stop:
+            epoch, skip = divmod(run.step, run.spe)
+            loader = _epoch_loader(run, epoch, skip)
+            run.net.train()
+            for batch in loader:
+                _train_step(run, batch, epoch, bar)
+                bar.update()
+            if run.step % run.spe == 0:
+                _end_epoch(run, evaluate)
+    except KeyboardInterrupt as exc:
+        run.result["interrupted"] = True
+        bar.close()
+        _save_interrupted(exc, run)
+        raise
+    finally:
+        bar.close()
+        if run.log is not None and run.result["interrupted"]:
+            run.log.close()
+
+
+def _train_step(run: _Run, batch: dict, epoch: int, bar) -> None:
+    """One optimizer step; a non-finite loss or gradient norm raises
+    :class:`TrainingDiverged` before the weights change."""
+    tc, dist, step = run.tc, run.dist, run.step
+    t0 = time.perf_counter()
+    lr = run.schedule.set_step(step)
+    check_input_size(run.minimum, batch)
+    try:
+        out = run.net(to_device(batch, run.dev))
+    except ValueError as exc:  # an op refusing inf/NaN inputs
+        if "finite" not in str(exc):
+            raise
+        raise run.diverged(step + 1, f"the forward pass met non-finite values ({exc})") from None
+    loss = out["loss"]
+    # one host sync (as the log's float(loss)); under DDP the non-finite gradients of one
+    # rank reach every rank, so all of them stop at the gradient check below
+    bad_loss = not bool(torch.isfinite(loss.detach()).all())
+    if bad_loss and not dist.enabled:
+        terms = {k: float(v) for k, v in out.get("losses", {}).items()}
+        raise run.diverged(step + 1, f"the loss is {float(loss.detach())} (terms: {terms})")
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if tc.grad_clip is not None:
+        gnorm = float(torch.nn.utils.clip_grad_norm_(run.params, tc.grad_clip))
+    else:
+        gnorm = _grad_norm(run.params)
+    if bad_loss or not math.isfinite(gnorm):  # no step: the weights stay good
+        raise run.diverged(step + 1, f"the loss is {float(loss.detach())}, the gradient norm "
+                                     f"{gnorm}")  # fmt: skip
+    run.optimizer.step()
+    run.step = step = step + 1
+    seconds = time.perf_counter() - t0
+    if step % max(1, tc.log_every) == 0 or step == run.stop:
+        vals = {"loss": float(loss.detach())}
+        vals.update({k: float(v) for k, v in out.get("losses", {}).items()})
+        vals = dist.mean(vals)
+        if dist.is_main:
+            run.log.write({"step": step, "epoch": epoch, "lr": lr, **vals, "grad_norm": gnorm,
+                           "seconds": seconds})  # fmt: skip
+        run.ema = vals["loss"] if run.ema is None else 0.9 * run.ema + 0.1 * vals["loss"]
+        bar.set_postfix(loss=f"{run.ema:.4f}", lr=f"{lr:.2e}", refresh=False)
+
+
+def _end_epoch(run: _Run, evaluate: bool) -> None:
+    """``last.pt`` (and ``epoch_N.pt`` every ``checkpoint_every``); an evaluation every
+    ``eval_every`` epochs."""
+    done, tc = run.step // run.spe, run.tc
+    every = tc.checkpoint_every
+    run.checkpoint(done if every > 0 and done % every == 0 else None)
+    run.epoch_saved_at = run.step
+    if evaluate and tc.eval_every > 0 and done % tc.eval_every == 0:
+        t_eval = time.perf_counter()
+        run.evaluate()
+        run.eval_seconds += time.perf_counter() - t_eval
+        run.evaluated_at = run.step
+
+
+def _finish(run: _Run, evaluate: bool) -> dict:
+    """``last.pt`` at the stop step (unless an epoch end just wrote it), the final
+    evaluation and its table; the result of :func:`train`."""
+    if run.epoch_saved_at != run.step:
+        run.checkpoint()
+    train_seconds = time.perf_counter() - run.t_loop - run.eval_seconds
+    if evaluate and run.evaluated_at != run.step:
+        run.evaluate()
+    res = run.result["eval"]
+    if run.dist.is_main and res is not None:
+        if res["kitti"] is not None:
+            sys.stdout.write(format_results(res["kitti"]))
+        if res["depth_mae"] is not None:
+            print(f"depth MAE (rendered vs LiDAR, {run.cfg.data.val_split}): "
+                  f"{res['depth_mae']:.3f} m")  # fmt: skip
+    if run.log is not None:
+        run.log.close()
+    run.result.update(step=run.step, epoch=run.step // run.spe, seconds=train_seconds)
+    return run.result
+
+
+def _save_interrupted(exc: KeyboardInterrupt, run: _Run) -> None:
+    """The save of a Ctrl-C / SIGTERM: ``last.pt`` at the current step; a second interrupt
     during it abandons the save (the previous file stays) and re-raises the first."""
+    main = run.dist.is_main
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if main else (lambda m: None)
     why = f"terminated ({exc.args[0]})" if isinstance(exc, Interrupted) else "interrupted"
-    say(f"\n{why} at step {step}: saving {last} (press Ctrl-C again to give up the save)")
+    say(f"\n{why} at step {run.step}: saving {run.last} (press Ctrl-C again to give up the "
+        f"save)")
     try:
-        checkpoint()
+        run.checkpoint()
     except KeyboardInterrupt:
-        held = saved_at()
-        say(f"interrupted again: the save was abandoned; {last} "
+        held = run.saved_at
+        say(f"interrupted again: the save was abandoned; {run.last} "
             + (f"still holds step {held}" if held is not None else "was not written"))
         raise exc from None
-    say(f"saved {last} at step {step}; continue with --resume")
+    say(f"saved {run.last} at step {run.step}; continue with --resume")
 
 
 # ---------------------------------------------------------------------------

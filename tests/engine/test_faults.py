@@ -144,7 +144,7 @@ def test_a_second_interrupt_during_the_save_keeps_the_old_checkpoint(tiny_cfg, t
                                                                      capsys, monkeypatch):
     import stub_model
 
-    from mononerd.engine import checkpoint as ck
+    from mononerd.engine import trainer as ck  # the trainer's save_checkpoint
 
     class Interrupted(stub_model.StubModel):
         calls = 0
