@@ -29,6 +29,13 @@ from typing import Any, Optional
 
 from mononerd.cli import reports_errors
 from mononerd.config import Config, load_config
+from mononerd.engine.data import build_dataset, prepare_data
+from mononerd.engine.evaluate import evaluate_model
+from mononerd.engine.infer import infer_frames
+from mononerd.engine.model import build_model, load_trained_model, resolve_device
+from mononerd.engine.pictures import loss_curve
+from mononerd.engine.trainer import train
+from mononerd.eval.kitti import format_results
 from mononerd.fileio import atomic_write, output_dir
 
 __all__ = ["QUICK_MAX_STEPS", "QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
@@ -164,14 +171,6 @@ def run_demo(
 ) -> dict:
     """The whole demo (see the module docs); returns the content of ``metrics.json``
     plus ``"report"`` (the path of ``index.html``)."""
-    from mononerd.engine.data import build_dataset, prepare_data
-    from mononerd.engine.evaluate import evaluate_model
-    from mononerd.engine.infer import infer_frames
-    from mononerd.engine.model import build_model, load_trained_model, resolve_device
-    from mononerd.engine.pictures import loss_curve
-    from mononerd.engine.trainer import train
-    from mononerd.eval.kitti import format_results
-
     t_start = time.perf_counter()
     out = output_dir(out)
     cfg = demo_config(config, quick, data, epochs, seed, overrides)
@@ -193,17 +192,31 @@ def run_demo(
     res = train(cfg, out / "run", max_steps=max_steps, device=device, workers=workers,
                 model_factory=model_factory, progress=progress, evaluate=True,
                 overwrite=True)  # fmt: skip
-    trained = res["eval"]
 
     say("[demo] pictures")
-    model, _, _ = load_trained_model(out / "run" / "last.pt", cfg, device, model_factory)
-    val = build_dataset(cfg, cfg.data.val_split)
-    k = min(len(val), QUICK_PICTURES if quick else PICTURES)
-    pictures = infer_frames(model, cfg, [val[i] for i in range(k)], out / "pictures", device)
+    pictures = _pictures(cfg, out, device, model_factory, QUICK_PICTURES if quick else PICTURES)
     has_loss = loss_curve(out / "run" / "log.jsonl", out / "loss.png",
                           f"training loss ({cfg.name})")  # fmt: skip
 
-    metrics = {
+    metrics = _metrics(cfg, res, untrained, device, quick)
+    index = _write_report(out, metrics, res["eval"], untrained, pictures, has_loss)
+    metrics["total_seconds"] = time.perf_counter() - t_start
+    say(f"[demo] done in {metrics['total_seconds']:.0f} s; report: {index.resolve()}")
+    return {**metrics, "report": str(index)}
+
+
+def _pictures(cfg: Config, out: Path, device: str, model_factory, count: int) -> dict:
+    """The pictures and KITTI files of the first ``count`` val frames, by the trained model."""
+    model, _, _ = load_trained_model(out / "run" / "last.pt", cfg, device, model_factory)
+    val = build_dataset(cfg, cfg.data.val_split)
+    k = min(len(val), count)
+    return infer_frames(model, cfg, [val[i] for i in range(k)], out / "pictures", device)
+
+
+def _metrics(cfg: Config, res: dict, untrained: dict, device: str, quick: bool) -> dict:
+    """The content of ``metrics.json`` (see the module docs)."""
+    trained = res["eval"]
+    return {
         "trained": trained["kitti"],
         "untrained": untrained["kitti"],
         "depth_mae": {"untrained": untrained["depth_mae"], "trained": trained["depth_mae"]},
@@ -217,14 +230,16 @@ def run_demo(
         "device": str(device),
         "quick": quick,
     }
+
+
+def _write_report(out: Path, metrics: dict, trained: dict, untrained: dict, pictures: dict,
+                  has_loss: bool) -> Path:  # fmt: skip
+    """``ap_table.txt``, ``metrics.json`` and ``index.html``; returns the latter."""
     tables = ["# trained\n", format_results(trained["kitti"]) if trained["kitti"] else "",
               "\n# untrained\n", format_results(untrained["kitti"]) if untrained["kitti"] else ""]
     atomic_write(out / "ap_table.txt", "".join(tables))
     atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    index = write_index(out, metrics, pictures, has_loss)
-    metrics["total_seconds"] = time.perf_counter() - t_start
-    say(f"[demo] done in {metrics['total_seconds']:.0f} s; report: {index.resolve()}")
-    return {**metrics, "report": str(index)}
+    return write_index(out, metrics, pictures, has_loss)
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

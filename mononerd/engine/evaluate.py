@@ -26,9 +26,13 @@ from typing import Any, Optional
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from mononerd.cli import reports_errors
 from mononerd.config import Config, config_diff, config_to_dict, load_config
+from mononerd.data.kitti import collate_kitti
+from mononerd.data.kitti_format import parse_label_lines
+from mononerd.engine.data import build_dataset, prepare_data, to_device
 from mononerd.engine.model import (
     check_input_size,
     default_device,
@@ -36,6 +40,7 @@ from mononerd.engine.model import (
     load_trained_model,
     resolve_device,
 )
+from mononerd.eval.kitti import evaluate, format_results, load_annos
 from mononerd.fileio import atomic_write, output_dir
 
 __all__ = ["configure_parser", "default_device", "evaluate_checkpoint", "evaluate_model",
@@ -64,13 +69,6 @@ def evaluate_model(
     (None without LiDAR), "frames": n, "split": split, "seconds": s, "out_dir": ...}``.
     The RNG states and the model's train/eval mode are left as they were.
     """
-    from tqdm import tqdm
-
-    from mononerd.data.kitti import collate_kitti
-    from mononerd.data.kitti_format import parse_label_lines
-    from mononerd.engine.data import build_dataset, to_device
-    from mononerd.eval.kitti import evaluate, load_annos
-
     split = split or cfg.data.val_split
     ds = dataset if dataset is not None else build_dataset(cfg, split)
     loader = torch.utils.data.DataLoader(
@@ -85,20 +83,60 @@ def evaluate_model(
     if out_dir is not None:
         out_dir = Path(out_dir)
         det_dir = output_dir(output_dir(out_dir, None) / "data", None)
-    near, far = cfg.model.frustum.near, cfg.model.frustum.far
+    t0 = time.perf_counter()
+    depth = _DepthError(cfg.model.frustum.near, cfg.model.frustum.far)
+    bar = tqdm(loader, desc=f"eval {split}", unit="batch", disable=not progress, leave=False)
+    ids, dt_annos = _predict(model, bar, device, det_dir, depth)
+    result = {
+        "kitti": _score(cfg, split, ids, dt_annos),
+        "depth_mae": depth.mae,
+        "frames": len(ids),
+        "split": split,
+        "seconds": time.perf_counter() - t0,
+        "out_dir": str(out_dir) if out_dir is not None else None,
+    }
+    if out_dir is not None:
+        _write_results(out_dir, result, checkpoint)
+    return result
+
+
+class _DepthError:
+    """The mean |rendered - LiDAR depth| over the pixels with a LiDAR depth in (near, far)."""
+
+    def __init__(self, near: float, far: float):
+        self.near, self.far = near, far
+        self.abs_sum, self.count = 0.0, 0
+
+    def add(self, pred: torch.Tensor, gt: torch.Tensor) -> None:
+        """``pred`` [B, H, W] (any device), ``gt`` [B, H', W'] on the CPU (the common
+        top-left part is compared)."""
+        pred = pred.detach().float().cpu()
+        h, w = min(pred.shape[1], gt.shape[1]), min(pred.shape[2], gt.shape[2])
+        pred, gt = pred[:, :h, :w], gt[:, :h, :w]
+        mask = (gt > self.near) & (gt < self.far)
+        self.abs_sum += float((pred[mask].double() - gt[mask].double()).abs().sum())
+        self.count += int(mask.sum())
+
+    @property
+    def mae(self) -> Optional[float]:
+        return self.abs_sum / self.count if self.count else None
+
+
+def _predict(model: torch.nn.Module, batches, device, det_dir: Optional[Path],
+             depth: _DepthError) -> tuple[list[str], list[dict]]:  # fmt: skip
+    """The model's detections of each frame (ids, annotations), written to
+    ``det_dir/<id>.txt``; the depth error accumulated. RNG states and the train/eval
+    mode are restored."""
     ids: list[str] = []
     dt_annos: list[dict] = []
-    abs_sum, count = 0.0, 0
     was_training = model.training
     np_state, py_state = np.random.get_state(), random.getstate()
-    t0 = time.perf_counter()
     devices = [torch.device(device).index or 0] if str(device).startswith("cuda") else []
     minimum = input_minimum(model)
     with torch.random.fork_rng(devices=devices), torch.no_grad():
         model.eval()
         try:
-            for batch in tqdm(loader, desc=f"eval {split}", unit="batch", disable=not progress,
-                              leave=False):  # fmt: skip
+            for batch in batches:
                 check_input_size(minimum, batch)
                 out = model(to_device(batch, device))
                 for i, fid in enumerate(batch["frame_id"]):
@@ -109,37 +147,30 @@ def evaluate_model(
                         atomic_write(det_dir / f"{fid}.txt", "".join(ln + "\n" for ln in lines),
                                      fsync=False)  # fmt: skip
                 if "depth" in batch and out.get("depth") is not None:
-                    pred = out["depth"].detach().float().cpu()
-                    gt = batch["depth"]
-                    h, w = min(pred.shape[1], gt.shape[1]), min(pred.shape[2], gt.shape[2])
-                    pred, gt = pred[:, :h, :w], gt[:, :h, :w]
-                    mask = (gt > near) & (gt < far)
-                    abs_sum += float((pred[mask].double() - gt[mask].double()).abs().sum())
-                    count += int(mask.sum())
+                    depth.add(out["depth"], batch["depth"])
         finally:
             model.train(was_training)
             np.random.set_state(np_state)
             random.setstate(py_state)
-    kitti = None
+    return ids, dt_annos
+
+
+def _score(cfg: Config, split: str, ids: list[str], dt_annos: list[dict]) -> Optional[dict]:
+    """The official KITTI APs of the detections against the split's labels (None for
+    the test split or without labels)."""
     label_dir = Path(cfg.data.root) / "training" / "label_2"
-    if split != "test" and label_dir.is_dir() and ids:
-        gt_annos = load_annos(label_dir, ids)
-        kitti = evaluate(gt_annos, dt_annos, classes=cfg.data.classes)
-    result = {
-        "kitti": kitti,
-        "depth_mae": abs_sum / count if count else None,
-        "frames": len(ids),
-        "split": split,
-        "seconds": time.perf_counter() - t0,
-        "out_dir": str(out_dir) if out_dir is not None else None,
-    }
-    if out_dir is not None:
-        if kitti is not None:
-            _write_json(out_dir / "metrics.json", kitti)
-        summary = {k: result[k] for k in ("kitti", "depth_mae", "frames", "split")}
-        summary["checkpoint"] = checkpoint
-        _write_json(out_dir / "summary.json", summary)
-    return result
+    if split == "test" or not label_dir.is_dir() or not ids:
+        return None
+    return evaluate(load_annos(label_dir, ids), dt_annos, classes=cfg.data.classes)
+
+
+def _write_results(out_dir: Path, result: dict, checkpoint: Optional[str]) -> None:
+    """``metrics.json`` (with labels) and ``summary.json``."""
+    if result["kitti"] is not None:
+        _write_json(out_dir / "metrics.json", result["kitti"])
+    summary = {k: result[k] for k in ("kitti", "depth_mae", "frames", "split")}
+    summary["checkpoint"] = checkpoint
+    _write_json(out_dir / "summary.json", summary)
 
 
 def evaluate_checkpoint(
@@ -154,8 +185,6 @@ def evaluate_checkpoint(
 ) -> dict:
     """:func:`evaluate_model` of the model in checkpoint ``ckpt`` (its stored config
     unless ``cfg``); the data is checked first (:func:`prepare_data`)."""
-    from mononerd.engine.data import prepare_data
-
     device = resolve_device(device)
     model, cfg, state = load_trained_model(ckpt, cfg, device, model_factory)
     diff = [k for k in config_diff(config_to_dict(cfg), state.get("config", {}))
@@ -187,8 +216,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 @reports_errors("eval")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.eval.kitti import format_results
-
     overrides = {"data.root": args.data} if args.data else {}
     cfg = load_config(args.config, **overrides)
     split = args.split or cfg.data.val_split
