@@ -347,3 +347,28 @@ def test_an_image_smaller_than_the_network_allows(tmp_path, capsys, synth_root):
     err = capsys.readouterr().err
     assert rc == 1 and "frame small: the network input is 32 x 32 pixels" in err
     assert "needs at least 61 x 61" in err and "Traceback" not in err
+
+
+def test_a_huge_lr_stops_as_diverged_and_keeps_finite_checkpoints(tiny_cfg, tmp_path, capsys,
+                                                                  monkeypatch):  # fmt: skip
+    """lr 1e37: the weights overflow within a few steps (whichever check sees it first);
+    an op refusing non-finite inputs in the forward is reported the same way."""
+    cfg = tiny_cfg(epochs=6, lr=1e37, warmup_epochs=0.0)
+    run = tmp_path / "run"
+    assert _train(cfg, run) == 1
+    err = capsys.readouterr().err
+    assert "training diverged at step" in err and "Traceback" not in err
+    for p in run.glob("*.pt"):
+        assert all(torch.isfinite(v).all() for v in load_checkpoint(p)["model"].values()), p
+    import stub_model
+
+    class OpRefuses(stub_model.StubModel):
+        def forward(self, batch):
+            raise ValueError("iou_3d: a must be finite (no NaN or inf), got non-finite values")
+
+    monkeypatch.setattr(stub_model, "OpRefuses", OpRefuses, raising=False)
+    rc = main(["train", cfg.source, "--model", "stub_model:OpRefuses", "--out",
+               str(tmp_path / "r2"), "--no-eval", "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 1 and "training diverged at step 1: the forward pass met non-finite" in err
+    assert "no checkpoint was written" in err
