@@ -23,12 +23,20 @@ from __future__ import annotations
 import argparse
 import html
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any, Optional
 
+from mononerd.cli import reports_errors
 from mononerd.config import Config, load_config
+from mononerd.engine.data import build_dataset, prepare_data
+from mononerd.engine.evaluate import evaluate_model
+from mononerd.engine.infer import infer_frames
+from mononerd.engine.model import build_model, load_trained_model, resolve_device
+from mononerd.engine.pictures import loss_curve
+from mononerd.engine.trainer import train
+from mononerd.eval.kitti import format_results
+from mononerd.fileio import atomic_write, output_dir
 
 __all__ = ["QUICK_MAX_STEPS", "QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
 
@@ -163,21 +171,12 @@ def run_demo(
 ) -> dict:
     """The whole demo (see the module docs); returns the content of ``metrics.json``
     plus ``"report"`` (the path of ``index.html``)."""
-    from mononerd.engine.data import build_dataset, prepare_data
-    from mononerd.engine.evaluate import default_device, evaluate_model, load_trained_model
-    from mononerd.engine.infer import infer_frames
-    from mononerd.engine.model import build_model
-    from mononerd.engine.pictures import loss_curve
-    from mononerd.engine.trainer import train
-    from mononerd.eval.kitti import format_results
-
     t_start = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out)
     cfg = demo_config(config, quick, data, epochs, seed, overrides)
     if quick and max_steps is None:
         max_steps = QUICK_MAX_STEPS
-    device = device or default_device()
+    device = str(resolve_device(device))
     workers = cfg.train.workers if workers is None else workers
     say = print if progress else (lambda *a, **k: None)
     say(f"[demo] config {cfg.name} ({cfg.source}), data {cfg.data.root}, device {device}")
@@ -193,17 +192,31 @@ def run_demo(
     res = train(cfg, out / "run", max_steps=max_steps, device=device, workers=workers,
                 model_factory=model_factory, progress=progress, evaluate=True,
                 overwrite=True)  # fmt: skip
-    trained = res["eval"]
 
     say("[demo] pictures")
-    model, _, _ = load_trained_model(out / "run" / "last.pt", cfg, device, model_factory)
-    val = build_dataset(cfg, cfg.data.val_split)
-    k = min(len(val), QUICK_PICTURES if quick else PICTURES)
-    pictures = infer_frames(model, cfg, [val[i] for i in range(k)], out / "pictures", device)
+    pictures = _pictures(cfg, out, device, model_factory, QUICK_PICTURES if quick else PICTURES)
     has_loss = loss_curve(out / "run" / "log.jsonl", out / "loss.png",
                           f"training loss ({cfg.name})")  # fmt: skip
 
-    metrics = {
+    metrics = _metrics(cfg, res, untrained, device, quick)
+    index = _write_report(out, metrics, res["eval"], untrained, pictures, has_loss)
+    metrics["total_seconds"] = time.perf_counter() - t_start
+    say(f"[demo] done in {metrics['total_seconds']:.0f} s; report: {index.resolve()}")
+    return {**metrics, "report": str(index)}
+
+
+def _pictures(cfg: Config, out: Path, device: str, model_factory, count: int) -> dict:
+    """The pictures and KITTI files of the first ``count`` val frames, by the trained model."""
+    model, _, _ = load_trained_model(out / "run" / "last.pt", cfg, device, model_factory)
+    val = build_dataset(cfg, cfg.data.val_split)
+    k = min(len(val), count)
+    return infer_frames(model, cfg, [val[i] for i in range(k)], out / "pictures", device)
+
+
+def _metrics(cfg: Config, res: dict, untrained: dict, device: str, quick: bool) -> dict:
+    """The content of ``metrics.json`` (see the module docs)."""
+    trained = res["eval"]
+    return {
         "trained": trained["kitti"],
         "untrained": untrained["kitti"],
         "depth_mae": {"untrained": untrained["depth_mae"], "trained": trained["depth_mae"]},
@@ -217,14 +230,16 @@ def run_demo(
         "device": str(device),
         "quick": quick,
     }
+
+
+def _write_report(out: Path, metrics: dict, trained: dict, untrained: dict, pictures: dict,
+                  has_loss: bool) -> Path:  # fmt: skip
+    """``ap_table.txt``, ``metrics.json`` and ``index.html``; returns the latter."""
     tables = ["# trained\n", format_results(trained["kitti"]) if trained["kitti"] else "",
               "\n# untrained\n", format_results(untrained["kitti"]) if untrained["kitti"] else ""]
-    (out / "ap_table.txt").write_text("".join(tables))
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    index = write_index(out, metrics, pictures, has_loss)
-    metrics["total_seconds"] = time.perf_counter() - t_start
-    say(f"[demo] done in {metrics['total_seconds']:.0f} s; report: {index.resolve()}")
-    return {**metrics, "report": str(index)}
+    atomic_write(out / "ap_table.txt", "".join(tables))
+    atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    return write_index(out, metrics, pictures, has_loss)
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -243,16 +258,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")  # fmt: skip
 
 
+@reports_errors("demo")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.data.kitti_format import KittiFormatError
-    from mononerd.engine.checkpoint import CheckpointError
-
-    try:
-        run_demo(args.out, args.quick, args.config, args.data, args.device, args.epochs,
-                 args.max_steps, args.seed, args.workers, args.model, not args.quiet)  # fmt: skip
-    except KeyboardInterrupt:
-        return 130
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mononerd demo: error: {exc}", file=sys.stderr)
-        return 1
+    run_demo(args.out, args.quick, args.config, args.data, args.device, args.epochs,
+             args.max_steps, args.seed, args.workers, args.model, not args.quiet)  # fmt: skip
     return 0

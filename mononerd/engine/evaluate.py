@@ -29,16 +29,29 @@ from typing import Any, Optional
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from mononerd.config import Config, config_from_dict, load_config
+from mononerd.cli import reports_errors
+from mononerd.config import Config, config_diff, config_to_dict, load_config
+from mononerd.data.kitti import collate_kitti
+from mononerd.data.kitti_format import parse_label_lines
+from mononerd.engine.data import build_dataset, prepare_data, to_device
+from mononerd.engine.model import (
+    check_input_size,
+    default_device,
+    input_minimum,
+    load_trained_model,
+    resolve_device,
+)
+from mononerd.eval.kitti import evaluate, format_results, load_annos
+from mononerd.fileio import atomic_write, output_dir
 
-__all__ = ["configure_parser", "evaluate_checkpoint", "evaluate_model", "run_cli"]
+__all__ = ["configure_parser", "default_device", "evaluate_checkpoint", "evaluate_model",
+           "load_trained_model", "run_cli"]
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
+    atomic_write(path, json.dumps(data, indent=2) + "\n")
 
 
 def evaluate_model(
@@ -59,13 +72,6 @@ def evaluate_model(
     (None without LiDAR), "frames": n, "split": split, "seconds": s, "out_dir": ...}``.
     The RNG states and the model's train/eval mode are left as they were.
     """
-    from tqdm import tqdm
-
-    from mononerd.data.kitti import collate_kitti
-    from mononerd.data.kitti_format import parse_label_lines
-    from mononerd.engine.data import build_dataset, to_device
-    from mononerd.eval.kitti import evaluate, load_annos
-
     split = split or cfg.data.val_split
     ds = dataset if dataset is not None else build_dataset(cfg, split)
     loader = torch.utils.data.DataLoader(
@@ -79,48 +85,14 @@ def evaluate_model(
     det_dir = None
     if out_dir is not None:
         out_dir = Path(out_dir)
-        det_dir = out_dir / "data"
-        det_dir.mkdir(parents=True, exist_ok=True)
-    near, far = cfg.model.frustum.near, cfg.model.frustum.far
-    ids: list[str] = []
-    dt_annos: list[dict] = []
-    abs_sum, count = 0.0, 0
-    was_training = model.training
-    np_state, py_state = np.random.get_state(), random.getstate()
+        det_dir = output_dir(output_dir(out_dir, None) / "data", None)
     t0 = time.perf_counter()
-    devices = [torch.device(device).index or 0] if str(device).startswith("cuda") else []
-    with torch.random.fork_rng(devices=devices), torch.no_grad():
-        model.eval()
-        try:
-            for batch in tqdm(loader, desc=f"eval {split}", unit="batch", disable=not progress,
-                              leave=False):  # fmt: skip
-                out = model(to_device(batch, device))
-                for i, fid in enumerate(batch["frame_id"]):
-                    lines = [str(line) for line in out["detections"][i]["kitti_lines"]]
-                    ids.append(fid)
-                    dt_annos.append(parse_label_lines(lines, f"<detections of {fid}>"))
-                    if det_dir is not None:
-                        (det_dir / f"{fid}.txt").write_text("".join(ln + "\n" for ln in lines))
-                if "depth" in batch and out.get("depth") is not None:
-                    pred = out["depth"].detach().float().cpu()
-                    gt = batch["depth"]
-                    h, w = min(pred.shape[1], gt.shape[1]), min(pred.shape[2], gt.shape[2])
-                    pred, gt = pred[:, :h, :w], gt[:, :h, :w]
-                    mask = (gt > near) & (gt < far)
-                    abs_sum += float((pred[mask].double() - gt[mask].double()).abs().sum())
-                    count += int(mask.sum())
-        finally:
-            model.train(was_training)
-            np.random.set_state(np_state)
-            random.setstate(py_state)
-    kitti = None
-    label_dir = Path(cfg.data.root) / "training" / "label_2"
-    if split != "test" and label_dir.is_dir() and ids:
-        gt_annos = load_annos(label_dir, ids)
-        kitti = evaluate(gt_annos, dt_annos, classes=cfg.data.classes)
+    depth = _DepthError(cfg.model.frustum.near, cfg.model.frustum.far)
+    bar = tqdm(loader, desc=f"eval {split}", unit="batch", disable=not progress, leave=False)
+    ids, dt_annos = _predict(model, bar, device, det_dir, depth)
     result = {
-        "kitti": kitti,
-        "depth_mae": abs_sum / count if count else None,
+        "kitti": _score(cfg, split, ids, dt_annos),
+        "depth_mae": depth.mae,
         "frames": len(ids),
         "split": split,
         "seconds": time.perf_counter() - t0,
@@ -132,35 +104,84 @@ def evaluate_model(
     if waymo is not None:
         result["waymo"] = waymo
     if out_dir is not None:
-        if kitti is not None or waymo is not None:  # metrics.json: Waymo's where there are
-            _write_json(out_dir / "metrics.json", kitti if waymo is None else waymo)
-        summary = {k: result[k] for k in ("kitti", "depth_mae", "frames", "split")}
-        summary.update({"waymo": waymo} if waymo is not None else {})
-        summary["checkpoint"] = checkpoint
-        _write_json(out_dir / "summary.json", summary)
+        _write_results(out_dir, result, checkpoint)
     return result
 
 
-def load_trained_model(
-    ckpt: str | Path,
-    cfg: Optional[Config] = None,
-    device: str | torch.device = "cpu",
-    model_factory=None,
-) -> tuple[torch.nn.Module, Config, dict]:
-    """(model with the checkpoint's weights on ``device``, config, checkpoint). The
-    config is ``cfg`` if given, else the one stored in the checkpoint."""
-    from mononerd.engine.checkpoint import load_checkpoint
-    from mononerd.engine.model import build_model
+class _DepthError:
+    """The mean |rendered - LiDAR depth| over the pixels with a LiDAR depth in (near, far)."""
 
-    state = load_checkpoint(ckpt)
-    if cfg is None:
-        cfg = config_from_dict(state["config"], str(ckpt))
-    model = build_model(cfg, model_factory)
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        raise ValueError(f"{ckpt}: the weights do not fit the model of the config: {exc}") from None
-    return model.to(device), cfg, state
+    def __init__(self, near: float, far: float):
+        self.near, self.far = near, far
+        self.abs_sum, self.count = 0.0, 0
+
+    def add(self, pred: torch.Tensor, gt: torch.Tensor) -> None:
+        """``pred`` [B, H, W] (any device), ``gt`` [B, H', W'] on the CPU (the common
+        top-left part is compared)."""
+        pred = pred.detach().float().cpu()
+        h, w = min(pred.shape[1], gt.shape[1]), min(pred.shape[2], gt.shape[2])
+        pred, gt = pred[:, :h, :w], gt[:, :h, :w]
+        mask = (gt > self.near) & (gt < self.far)
+        self.abs_sum += float((pred[mask].double() - gt[mask].double()).abs().sum())
+        self.count += int(mask.sum())
+
+    @property
+    def mae(self) -> Optional[float]:
+        return self.abs_sum / self.count if self.count else None
+
+
+def _predict(model: torch.nn.Module, batches, device, det_dir: Optional[Path],
+             depth: _DepthError) -> tuple[list[str], list[dict]]:  # fmt: skip
+    """The model's detections of each frame (ids, annotations), written to
+    ``det_dir/<id>.txt``; the depth error accumulated. RNG states and the train/eval
+    mode are restored."""
+    ids: list[str] = []
+    dt_annos: list[dict] = []
+    was_training = model.training
+    np_state, py_state = np.random.get_state(), random.getstate()
+    devices = [torch.device(device).index or 0] if str(device).startswith("cuda") else []
+    minimum = input_minimum(model)
+    with torch.random.fork_rng(devices=devices), torch.no_grad():
+        model.eval()
+        try:
+            for batch in batches:
+                check_input_size(minimum, batch)
+                out = model(to_device(batch, device))
+                for i, fid in enumerate(batch["frame_id"]):
+                    lines = [str(line) for line in out["detections"][i]["kitti_lines"]]
+                    ids.append(fid)
+                    dt_annos.append(parse_label_lines(lines, f"<detections of {fid}>"))
+                    if det_dir is not None:
+                        atomic_write(det_dir / f"{fid}.txt", "".join(ln + "\n" for ln in lines),
+                                     fsync=False)  # fmt: skip
+                if "depth" in batch and out.get("depth") is not None:
+                    depth.add(out["depth"], batch["depth"])
+        finally:
+            model.train(was_training)
+            np.random.set_state(np_state)
+            random.setstate(py_state)
+    return ids, dt_annos
+
+
+def _score(cfg: Config, split: str, ids: list[str], dt_annos: list[dict]) -> Optional[dict]:
+    """The official KITTI APs of the detections against the split's labels (None for
+    the test split or without labels)."""
+    label_dir = Path(cfg.data.root) / "training" / "label_2"
+    if split == "test" or not label_dir.is_dir() or not ids:
+        return None
+    return evaluate(load_annos(label_dir, ids), dt_annos, classes=cfg.data.classes)
+
+
+def _write_results(out_dir: Path, result: dict, checkpoint: Optional[str]) -> None:
+    """``metrics.json`` (with labels: the Waymo metrics where there are, else KITTI's)
+    and ``summary.json``."""
+    waymo = result.get("waymo")
+    if result["kitti"] is not None or waymo is not None:
+        _write_json(out_dir / "metrics.json", result["kitti"] if waymo is None else waymo)
+    summary = {k: result[k] for k in ("kitti", "depth_mae", "frames", "split")}
+    summary.update({"waymo": waymo} if waymo is not None else {})
+    summary["checkpoint"] = checkpoint
+    _write_json(out_dir / "summary.json", summary)
 
 
 def evaluate_checkpoint(
@@ -175,13 +196,9 @@ def evaluate_checkpoint(
 ) -> dict:
     """:func:`evaluate_model` of the model in checkpoint ``ckpt`` (its stored config
     unless ``cfg``); the data is checked first (:func:`prepare_data`)."""
-    from mononerd.engine.data import prepare_data
-
+    device = resolve_device(device)
     model, cfg, state = load_trained_model(ckpt, cfg, device, model_factory)
-    from mononerd.config import config_to_dict
-    from mononerd.engine.trainer import _diff_keys
-
-    diff = [k for k in _diff_keys(config_to_dict(cfg), state.get("config", {}))
+    diff = [k for k in config_diff(config_to_dict(cfg), state.get("config", {}))
             if not k.startswith("train.") and k != "data.root"]  # fmt: skip
     if diff:
         print(f"eval: the config differs from the checkpoint's in {', '.join(diff)}",
@@ -195,10 +212,6 @@ def evaluate_checkpoint(
 # ---------------------------------------------------------------------------
 # command line: mononerd eval
 # ---------------------------------------------------------------------------
-def default_device() -> str:
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("config", help="config file or shipped config name")
     parser.add_argument("--ckpt", required=True, help="checkpoint (e.g. RUN_DIR/last.pt)")
@@ -212,22 +225,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="model factory (default: mononerd.models:MonoNeRD)")  # fmt: skip
 
 
+@reports_errors("eval")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.data.kitti_format import KittiFormatError
-    from mononerd.engine.checkpoint import CheckpointError
-    from mononerd.eval.kitti import format_results
-
-    try:
-        overrides = {"data.root": args.data} if args.data else {}
-        cfg = load_config(args.config, **overrides)
-        split = args.split or cfg.data.val_split
-        out = Path(args.out) if args.out else Path(args.ckpt).parent / f"eval_{split}"
-        workers = cfg.train.workers if args.workers is None else args.workers
-        res = evaluate_checkpoint(args.ckpt, cfg, split, out, args.device or default_device(),
-                                  args.model, workers=workers, progress=True)  # fmt: skip
-    except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mononerd eval: error: {exc}", file=sys.stderr)
-        return 1
+    overrides = {"data.root": args.data} if args.data else {}
+    cfg = load_config(args.config, **overrides)
+    split = args.split or cfg.data.val_split
+    out = Path(args.out) if args.out else Path(args.ckpt).parent / f"eval_{split}"
+    workers = cfg.train.workers if args.workers is None else args.workers
+    res = evaluate_checkpoint(args.ckpt, cfg, split, out, args.device or default_device(),
+                              args.model, workers=workers, progress=True)  # fmt: skip
     if res["kitti"] is not None:
         sys.stdout.write(format_results(res["kitti"]))
     if res.get("waymo") is not None:  # a converted Waymo split (mononerd.engine.waymo_eval)
