@@ -1,7 +1,9 @@
 """Camera and 3D-box geometry shared by ``data``, ``eval`` and ``models``.
 
-NumPy in, NumPy out (float64 unless stated); no torch import, so the evaluator
-runs without torch. Every function broadcasts over leading dimensions ``...``.
+NumPy in, NumPy out (float64 unless stated); no torch import at module level, so
+the evaluator runs without torch. Every function broadcasts over leading dimensions
+``...``. :class:`Camera` is the exception: the network input's camera as torch tensors
+(it imports torch when its methods run).
 
 Frames
 ------
@@ -27,9 +29,13 @@ Box formats
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any, ClassVar, Optional, Sequence
+
 import numpy as np
 
 __all__ = [
+    "Camera",
     "alpha_to_ry",
     "bev_rect_cam",
     "bev_rect_lidar",
@@ -40,6 +46,7 @@ __all__ = [
     "boxes_to_2d",
     "cam_overlaps_paired",
     "cam_to_lidar_points",
+    "crop_matrix",
     "crop_projection",
     "iou_2d",
     "image_boxes_and_truncation",
@@ -54,6 +61,7 @@ __all__ = [
     "rect_intersection_paired",
     "rect_to_velo",
     "ry_to_alpha",
+    "uncrop_projection",
     "unproject_points",
     "velo_to_rect",
     "wrap_angle",
@@ -184,13 +192,170 @@ def unproject_points(P: np.ndarray, uv: np.ndarray, depth: np.ndarray) -> np.nda
     return s[..., None] * ray - off
 
 
+def crop_matrix(top: float, left: float, scale: float = 1.0) -> np.ndarray:
+    """``A = [[s, 0, -left], [0, s, -top], [0, 0, 1]]``: original pixels -> pixels of the
+    image resized by ``s`` and cropped at ``(top, left)`` (in resized pixels)."""
+    return np.array([[scale, 0.0, -left], [0.0, scale, -top], [0.0, 0.0, 1.0]])
+
+
 def crop_projection(P: np.ndarray, top: float, left: float, scale: float = 1.0) -> np.ndarray:
     """The 3x4 matrix after resizing the image by ``scale`` and then cropping it at
-    ``(top, left)`` (in resized pixels): ``P' = [[1,0,-left],[0,1,-top],[0,0,1]] diag(s,s,1) P``.
+    ``(top, left)`` (in resized pixels): ``P' = A P`` with ``A`` of :func:`crop_matrix`
+    (``[[1,0,-left],[0,1,-top],[0,0,1]] diag(s,s,1)``).
     """
     P = np.asarray(P, dtype=np.float64)
-    A = np.array([[scale, 0.0, -left], [0.0, scale, -top], [0.0, 0.0, 1.0]])
-    return A @ P
+    return crop_matrix(top, left, scale) @ P
+
+
+def uncrop_projection(P: np.ndarray, top: float, left: float, scale: float = 1.0) -> np.ndarray:
+    """Inverse of :func:`crop_projection`: ``A^-1 P'``, the original image's matrix."""
+    return np.linalg.solve(crop_matrix(top, left, scale), np.asarray(P, dtype=np.float64))
+
+
+@dataclass
+class Camera:
+    """The camera of a network input: what projects camera-rect points onto its pixels
+    and unprojects its pixels, for one frame or a batch (leading dimension ``B``).
+
+    Fields (torch tensors; ``[...]`` is ``[]`` for one frame, ``[B]`` for a batch):
+
+    - ``P2`` float32 ``[..., 3, 4]``: the left camera after resize and crop
+      (:func:`crop_projection` of the calibration's P2);
+    - ``P3`` float32 ``[..., 3, 4]`` or None: the right camera, preprocessed alike;
+    - ``crop`` int64 ``[..., 2]``: (top, left) of the crop in resized pixels;
+    - ``scale`` float32 ``[...]``: the resize factor applied first;
+    - ``image_shape`` int64 ``[..., 2]``: (H, W) of the original image;
+    - ``input_shape`` int64 ``[..., 2]``: (H, W) of the image part of the input
+      (before the zero padding).
+
+    Built once by the dataset (:meth:`from_preprocessing`), batched by
+    :meth:`stack` (the collate), moved by :meth:`to`; it pickles (DataLoader workers).
+    ``view`` selects P2 (``"left"``) or P3 (``"right"``).
+    """
+
+    P2: Any
+    P3: Any = None
+    crop: Any = None
+    scale: Any = None
+    image_shape: Any = None
+    input_shape: Any = None
+
+    _FIELDS: ClassVar[tuple[str, ...]] = ("P2", "P3", "crop", "scale", "image_shape", "input_shape")
+
+    @classmethod
+    def from_preprocessing(cls, P2: np.ndarray, P3: Optional[np.ndarray], top: int, left: int,
+                           scale: float, image_shape: tuple[int, int],
+                           input_shape: tuple[int, int]) -> Camera:
+        """One frame's camera from the preprocessed (cropped) float64 matrices."""
+        import torch
+
+        def f32(P):
+            return None if P is None else torch.from_numpy(np.asarray(P).astype(np.float32))
+
+        return cls(f32(P2), f32(P3), torch.tensor([top, left], dtype=torch.int64),
+                   torch.tensor(float(scale), dtype=torch.float32),
+                   torch.tensor(list(image_shape), dtype=torch.int64),
+                   torch.tensor(list(input_shape), dtype=torch.int64))
+
+    @classmethod
+    def stack(cls, cameras: Sequence[Camera]) -> Camera:
+        """The batch ``[B, ...]`` of per-frame cameras (all with or all without P3)."""
+        import torch
+
+        def st(name):
+            vals = [getattr(c, name) for c in cameras]
+            if all(v is None for v in vals):
+                return None
+            if any(v is None for v in vals):
+                raise ValueError(f"Camera.stack: {name} is set for some frames only")
+            return torch.stack(vals)
+
+        return cls(**{name: st(name) for name in cls._FIELDS})
+
+    def _map(self, fn) -> Camera:
+        return type(self)(**{n: None if getattr(self, n) is None else fn(getattr(self, n))
+                             for n in self._FIELDS})
+
+    def to(self, *args, **kwargs) -> Camera:
+        """Every tensor moved with ``Tensor.to`` (a device; dtypes are left as they are)."""
+        return self._map(lambda t: t.to(*args, **kwargs))
+
+    def pin_memory(self) -> Camera:
+        return self._map(lambda t: t.pin_memory())
+
+    def __getitem__(self, index) -> Camera:
+        """Frame ``index`` (an int: one frame; a slice: a smaller batch)."""
+        return self._map(lambda t: t[index])
+
+    def __len__(self) -> int:
+        return self.P2.shape[0]
+
+    def projection(self, view: str = "left"):
+        """P2 (``view="left"``) or P3 (``"right"``), ``[..., 3, 4]``."""
+        if view == "left":
+            return self.P2
+        if view == "right":
+            if self.P3 is None:
+                raise ValueError("Camera: the right view needs P3 (data.load_right: true)")
+            return self.P3
+        raise ValueError(f"Camera: view must be 'left' or 'right', got {view!r}")
+
+    def project(self, points, view: str = "left"):
+        """Batched points ``[B, P, 3]`` (camera-rect) -> homogeneous ``P [X; 1]``
+        ``[B, P, 3]``: the pixel is ``hom[..., :2] / hom[..., 2]``."""
+        P = self.projection(view)
+        return points @ P[:, :, :3].transpose(1, 2) + P[:, None, :, 3]
+
+    def pixel_rays(self, h: int, w: int, stride: int, view: str = "left"):
+        """``M^-1 [u, v, 1]`` (M = P[:, :, :3]) for feature pixel (i, j) at input pixel
+        (u, v) = (stride j, stride i): ``[B, h, w, 3]`` (z component 1 for a rectified
+        camera)."""
+        import torch
+
+        P = self.projection(view)
+        B = P.shape[0]
+        v, u = torch.meshgrid(torch.arange(h, dtype=P.dtype, device=P.device) * stride,
+                              torch.arange(w, dtype=P.dtype, device=P.device) * stride,
+                              indexing="ij")
+        q = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(1, h * w, 3).expand(B, -1, -1)
+        rays = torch.linalg.solve(P[:, :, :3], q.transpose(1, 2)).transpose(1, 2)
+        return rays.reshape(B, h, w, 3)
+
+    def ray_norms(self, h: int, w: int, stride: int, view: str = "left"):
+        """``||M^-1 [u, v, 1]||`` per feature pixel, ``[B, h, w]`` (turns depth spacing
+        into distance along the ray)."""
+        import torch
+
+        return torch.linalg.vector_norm(self.pixel_rays(h, w, stride, view), dim=-1)
+
+    def unproject(self, depths, h: int, w: int, stride: int, view: str = "left"):
+        """Camera-rect points ``[B, D h w, 3]`` (plane-major) of the feature pixels of
+        :meth:`pixel_rays` at the camera depths (z) ``depths [B, D]``: with ``P = [M | p]``,
+        ``X = lam M^-1 [u, v, 1] - M^-1 p`` and ``lam`` such that ``X_z = depth``."""
+        import torch
+
+        P = self.projection(view)
+        M, p = P[:, :, :3], P[:, :, 3]
+        rays = self.pixel_rays(h, w, stride, view)                        # [B, h, w, 3]
+        off = torch.linalg.solve(M, p[..., None])[..., 0]                 # M^-1 p  [B, 3]
+        lam = (depths[:, :, None, None] + off[:, None, None, None, 2]) / rays[:, None, ..., 2]
+        pts = lam[..., None] * rays[:, None] - off[:, None, None, None, :]
+        return pts.reshape(P.shape[0], -1, 3)
+
+    def original_projection(self) -> np.ndarray:
+        """One frame's P2 of the original image (crop and scale undone,
+        :func:`uncrop_projection`), float64 ``[3, 4]``."""
+        def np64(x):
+            return np.asarray(x.detach().cpu().numpy(), dtype=np.float64)
+
+        top, left = np64(self.crop).reshape(2)
+        return uncrop_projection(np64(self.P2).reshape(3, 4), top, left,
+                                 float(np64(self.scale).reshape(())))
+
+    def original_image_shape(self) -> tuple[int, int]:
+        """One frame's (H, W) of the original image."""
+        H, W = (int(v) for v in self.image_shape.reshape(2).tolist())
+        return H, W
 
 
 # ---------------------------------------------------------------------------

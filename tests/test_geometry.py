@@ -307,3 +307,75 @@ def test_kitti_constants_are_defined_once():
     assert D.DEFAULT_CLASSES is E.DEFAULT_CLASSES is F.KITTI_CLASSES
     assert E.MIN_HEIGHT is F.MIN_HEIGHT and E.MAX_TRUNCATION is F.MAX_TRUNCATION
     assert E.MAX_OCCLUSION is F.MAX_OCCLUSION
+
+
+# ---------------------------------------------------------------------------
+# the camera value
+# ---------------------------------------------------------------------------
+def _camera_pair():
+    torch = pytest.importorskip("torch")
+    P3 = P2.copy()
+    P3[0, 3] -= 0.54 * P2[0, 0]
+    a = G.Camera.from_preprocessing(G.crop_projection(P2, 55, 0, 1.0),
+                                    G.crop_projection(P3, 55, 0, 1.0), 55, 0, 1.0,
+                                    (375, 1242), (320, 1242))
+    b = G.Camera.from_preprocessing(G.crop_projection(P2, 16, 8, 0.5),
+                                    G.crop_projection(P3, 16, 8, 0.5), 16, 8, 0.5,
+                                    (375, 1242), (48, 80))
+    return torch, a, b
+
+
+def test_camera_batches_indexes_moves_and_pickles():
+    import pickle
+
+    torch, a, b = _camera_pair()
+    cams = G.Camera.stack([a, b])
+    assert cams.P2.shape == (2, 3, 4) and cams.P3.shape == (2, 3, 4) and len(cams) == 2
+    assert cams.crop.tolist() == [[55, 0], [16, 8]] and cams.scale.tolist() == [1.0, 0.5]
+    assert cams.input_shape.tolist() == [[320, 1242], [48, 80]]
+    one = cams[1]
+    for name in G.Camera._FIELDS:
+        assert torch.equal(getattr(one, name), getattr(b, name))
+    assert len(cams[1:2]) == 1 and torch.equal(cams[1:2].P2[0], b.P2)
+    back = pickle.loads(pickle.dumps(cams))
+    assert all(torch.equal(getattr(back, n), getattr(cams, n)) for n in G.Camera._FIELDS)
+    moved = cams.to("cpu", non_blocking=False)
+    assert moved.P2.device.type == "cpu" and moved.crop.dtype == torch.int64
+    with pytest.raises(ValueError, match="P3 is set for some frames only"):
+        G.Camera.stack([a, G.Camera(a.P2, None, a.crop, a.scale, a.image_shape, a.input_shape)])
+    with pytest.raises(ValueError, match="needs P3"):
+        G.Camera(cams.P2).projection("right")
+    with pytest.raises(ValueError, match="view must be"):
+        cams.projection("top")
+
+
+def test_camera_projection_unprojection_and_original_matrix():
+    torch, a, b = _camera_pair()
+    cams = G.Camera.stack([a, b])
+    # unproject the feature pixels at some depths, project back: the same pixels
+    h, w, stride = 3, 4, 4
+    depths = torch.tensor([[5.0, 20.0], [8.0, 40.0]])
+    for view in ("left", "right"):
+        pts = cams.unproject(depths, h, w, stride, view).double()          # [2, 2 h w, 3]
+        np.testing.assert_allclose(pts[..., 2].reshape(2, 2, h * w).numpy(),
+                                   depths[:, :, None].expand(2, 2, h * w).numpy(), rtol=1e-5)
+        P = cams.projection(view).double()
+        hom = pts @ P[:, :, :3].transpose(1, 2) + P[:, None, :, 3]
+        uv = (hom[..., :2] / hom[..., 2:]).reshape(2, 2, h, w, 2)
+        v, u = np.meshgrid(np.arange(h) * stride, np.arange(w) * stride, indexing="ij")
+        np.testing.assert_allclose(uv[..., 0].numpy(), np.broadcast_to(u, (2, 2, h, w)), atol=1e-3)
+        np.testing.assert_allclose(uv[..., 1].numpy(), np.broadcast_to(v, (2, 2, h, w)), atol=1e-3)
+    # project: the homogeneous coordinates of P [X; 1]
+    X = torch.tensor([[[1.0, 1.5, 20.0]], [[-4.0, 0.5, 8.0]]])
+    uv_np, _ = G.project_points(b.P2.double().numpy(), X[1].double().numpy())
+    hom = cams.project(X)
+    np.testing.assert_allclose((hom[1, :, :2] / hom[1, :, 2:]).numpy(), uv_np, rtol=1e-5)
+    # ray norms: ||M^-1 [u, v, 1]||, z component 1 for KITTI's rectified camera
+    rays = cams.pixel_rays(h, w, stride)
+    np.testing.assert_allclose(rays[..., 2].numpy(), 1.0, atol=1e-6)
+    torch.testing.assert_close(cams.ray_norms(h, w, stride), rays.norm(dim=-1))
+    # the original image's matrix: the crop and scale undone
+    np.testing.assert_allclose(cams[1].original_projection(), P2, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(G.uncrop_projection(G.crop_projection(P2, 16, 8, 0.5), 16, 8, 0.5),
+                               P2, rtol=1e-12, atol=1e-9)
+    assert cams[0].original_image_shape() == (375, 1242)

@@ -22,6 +22,7 @@ import torch
 
 from mononerd.benchmarks import Row, peak_in_subprocess, timeit
 from mononerd.data.kitti_format import KITTI_IMAGE_SHAPE, KITTI_P2
+from mononerd.geometry import Camera
 
 CONFIGS = ("synthetic", "kitti")
 FUSED = ("mononerd::volume_render", "mononerd::frustum_sampling")
@@ -63,9 +64,10 @@ def make_batch(cfg, seed: int = 0) -> dict[str, Any]:
     boxes = torch.tensor([[[12.0, 1.5, -0.9, 3.9, 1.6, 1.5, 0.1], [20.0, -3.0, -0.9, 4.2, 1.7,
                                                                    1.6, 1.5]]])
     return {"image": torch.randn(1, 3, H, W, generator=g),
-            "image_raw": torch.rand(1, 3, H, W, generator=g), "depth": depth, "P2": P2,
+            "image_raw": torch.rand(1, 3, H, W, generator=g), "depth": depth,
+            "camera": Camera(P2, input_shape=torch.tensor([[H, W]])),
             "points_rect": pts, "points_mask": torch.ones(1, n, dtype=torch.bool),
-            "input_shape": torch.tensor([[H, W]]), "gt_boxes_lidar": boxes,
+            "gt_boxes_lidar": boxes,
             "gt_classes": torch.ones(1, 2, dtype=torch.int64)}
 
 
@@ -151,13 +153,14 @@ def stage_times(name: str, backend: str, quick: bool) -> dict[str, float]:
 
     times["frustum + 3D convs (f1, f2)"], (sdf, features, colour) = run(fields, leaf(feat))
     sdf, features, colour = leaf(sdf), leaf(features), leaf(colour)
-    times["rendering"], _ = run(lambda c, d: render_own_view(c, d, rep.beta(), t, batch["P2"], 4,
-                                                             1.0, backend), colour, sdf)
+    times["rendering"], _ = run(lambda c, d: render_own_view(c, d, rep.beta(), t,
+                                                             batch["camera"], 4, 1.0, backend),
+                                colour, sdf)
     h, w = sdf.shape[-2:]
     size, dr = frustum_extent(h, w, 4, fr.near, fr.far, fr.num_planes)
     times["voxel sampling"], vol = run(
-        lambda f, d: rep.voxels.sample(f, sdf_to_density(d, rep.beta())[:, None], batch["P2"],
-                                       size, dr, backend), features, sdf)
+        lambda f, d: rep.voxels.sample(f, sdf_to_density(d, rep.beta())[:, None],
+                                       batch["camera"].P2, size, dr, backend), features, sdf)
     times["voxel 3D conv + pool"], pooled = run(lambda v: rep.voxels.pool(rep.voxels.convs(v)),
                                                 leaf(vol))
     times["BEV"], bev = run(model.bev, leaf(pooled))

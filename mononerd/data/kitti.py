@@ -39,7 +39,13 @@ from mononerd.data.kitti_format import (
     read_split_file,
     read_velodyne,
 )
-from mononerd.geometry import boxes_cam_to_lidar, crop_projection, project_points, velo_to_rect
+from mononerd.geometry import (
+    Camera,
+    boxes_cam_to_lidar,
+    crop_projection,
+    project_points,
+    velo_to_rect,
+)
 
 __all__ = [
     "DEFAULT_CLASSES",
@@ -186,9 +192,10 @@ class KittiDataset(Dataset):
     - ``image`` float32 ``[3, H, W]``: normalised RGB, zero padding;
       ``image_raw`` float32 ``[3, H, W]``: RGB in [0, 1] (for the RGB loss);
       ``image_right`` / ``image_right_raw`` when ``load_right``.
-    - ``P2``, ``P3`` float32 ``[3, 4]``: projections after resize + crop
-      (``P3`` only when the calib file has it); ``R0_rect`` ``[3, 3]``;
-      ``Tr_velo_to_cam`` ``[3, 4]``.
+    - ``camera``: the input's :class:`mononerd.geometry.Camera` (P2, and P3 when the
+      calib file has it, after resize + crop; the crop, the scale, the original
+      ``image_shape`` (H, W) and the ``input_shape``: the image part of the input
+      before padding); ``R0_rect`` ``[3, 3]``; ``Tr_velo_to_cam`` ``[3, 4]``.
     - ``points`` float32 ``[P, 4]``: the scan in the Velodyne frame (x, y, z,
       reflectance); ``points_rect`` ``[P, 4]``: the same in camera-rect;
       ``depth`` float32 ``[H, W]``: sparse depth map (:func:`sparse_depth_map`,
@@ -201,10 +208,7 @@ class KittiDataset(Dataset):
       clipped); ``gt_truncated``, ``gt_occluded`` (int64), ``gt_alpha``,
       ``gt_difficulty`` (int64, :func:`kitti_difficulty`, on the original image).
     - ``dontcare_boxes_2d`` float32 ``[K, 4]`` in input-image pixels.
-    - ``frame_id`` str; ``image_shape`` int64 ``[2]`` original (H, W);
-      ``input_shape`` int64 ``[2]``: the image part of the input before padding;
-      ``crop`` int64 ``[2]``: (top, left) of the crop in resized pixels;
-      ``scale`` float.
+    - ``frame_id`` str.
     """
 
     def __init__(
@@ -393,15 +397,13 @@ def build_sample(
         )
     top, left, scale, in_h, in_w = geo
     P2 = crop_projection(calib.P2, top, left, scale)
-    sample["P2"] = torch.from_numpy(P2.astype(np.float32))
-    if calib.P3 is not None:
-        sample["P3"] = torch.from_numpy(
-            crop_projection(calib.P3, top, left, scale).astype(np.float32)
-        )
-    elif image_right is not None:
+    P3 = None if calib.P3 is None else crop_projection(calib.P3, top, left, scale)
+    if P3 is None and image_right is not None:
         raise KittiFormatError(
             paths.get("calib", "<calib>"), "missing P3 (needed for the right image)"
         )
+    sample["camera"] = Camera.from_preprocessing(P2, P3, top, left, scale, (H0, W0),
+                                                 (in_h, in_w))
     sample["R0_rect"] = torch.from_numpy(calib.R0_rect.astype(np.float32))
     sample["Tr_velo_to_cam"] = torch.from_numpy(calib.Tr_velo_to_cam.astype(np.float32))
     H, W = img.shape[1:]
@@ -419,10 +421,6 @@ def build_sample(
         sample["depth"] = torch.from_numpy(depth)
     anno = empty_anno() if anno is None else anno
     sample.update(_label_tensors(anno, top, left, scale, classes, class_map))
-    sample["image_shape"] = torch.tensor([H0, W0], dtype=torch.int64)
-    sample["input_shape"] = torch.tensor([in_h, in_w], dtype=torch.int64)
-    sample["crop"] = torch.tensor([top, left], dtype=torch.int64)
-    sample["scale"] = float(scale)
     return sample
 
 
@@ -430,7 +428,7 @@ def build_sample(
 # collate
 # ---------------------------------------------------------------------------
 _IMAGE_KEYS = ("image", "image_raw", "image_right", "image_right_raw", "depth")
-_STACK_KEYS = ("P2", "P3", "R0_rect", "Tr_velo_to_cam", "image_shape", "input_shape", "crop")
+_STACK_KEYS = ("R0_rect", "Tr_velo_to_cam")
 _LIST_KEYS = ("frame_id", "gt_names")
 # padded per-object keys -> the count key written next to them
 _PAD_GROUPS = {
@@ -468,7 +466,7 @@ def collate_kitti(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     ``gt_classes`` are 0) with the counts in ``num_gt``, ``num_dontcare``,
     ``num_points`` ``[B]`` and the masks ``gt_mask [B, Nmax]``,
     ``points_mask [B, Pmax]``. ``frame_id`` and ``gt_names`` stay lists;
-    ``scale`` becomes a float tensor ``[B]``.
+    ``camera`` becomes the batch's :class:`~mononerd.geometry.Camera` (:meth:`Camera.stack`).
     """
     if not samples:
         raise ValueError("collate_kitti needs at least one sample")
@@ -486,8 +484,8 @@ def collate_kitti(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     for key in _LIST_KEYS:
         if key in keys:
             batch[key] = [s[key] for s in samples]
-    if "scale" in keys:
-        batch["scale"] = torch.tensor([s["scale"] for s in samples], dtype=torch.float32)
+    if "camera" in keys:
+        batch["camera"] = Camera.stack([s["camera"] for s in samples])
     for count_key, group in _PAD_GROUPS.items():
         present = [k for k in group if k in keys]
         if not present:
@@ -502,7 +500,7 @@ def collate_kitti(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
             batch["gt_mask"] = mask
         elif count_key == "num_points":
             batch["points_mask"] = mask
-    known = set(_IMAGE_KEYS + _STACK_KEYS + _LIST_KEYS) | {"scale"}
+    known = set(_IMAGE_KEYS + _STACK_KEYS + _LIST_KEYS) | {"camera"}
     known |= {k for g in _PAD_GROUPS.values() for k in g}
     for key in keys - known:  # anything else: a list
         batch[key] = [s[key] for s in samples]

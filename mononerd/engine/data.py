@@ -272,10 +272,14 @@ def epoch_batches(
 
 
 def to_device(batch: dict[str, Any], device: torch.device | str) -> dict[str, Any]:
-    """Every tensor value of a batch moved to ``device`` (lists stay)."""
+    """Every tensor value of a batch, and its ``camera``, moved to ``device`` (lists
+    stay)."""
+    from mononerd.geometry import Camera
+
     non_blocking = str(device).startswith("cuda")
     return {
-        k: v.to(device, non_blocking=non_blocking) if isinstance(v, torch.Tensor) else v
+        k: v.to(device, non_blocking=non_blocking)
+        if isinstance(v, (torch.Tensor, Camera)) else v
         for k, v in batch.items()
     }
 

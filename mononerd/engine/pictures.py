@@ -96,9 +96,10 @@ def save_frame_pictures(
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    in_h, in_w = (int(v) for v in _np(sample["input_shape"][index]))
+    camera = sample["camera"][index]
+    in_h, in_w = (int(v) for v in _np(camera.input_shape))
     image = _np(sample["image_raw"][index]).transpose(1, 2, 0)[:in_h, :in_w].clip(0, 1)
-    P2 = _np(sample["P2"][index]).astype(np.float64)
+    P2 = _np(camera.P2).astype(np.float64)
     det = output["detections"][index]
     anno = parse_label_lines(list(det["kitti_lines"]), f"<detections of {frame_id}>")
     boxes_cam = np.concatenate([anno["location"], anno["dimensions"],

@@ -323,7 +323,7 @@ class Aux2DHead(nn.Module):
         """The 2D loss of a batch: ``(total, terms)``.
 
         GT: ``gt_boxes_2d [B, N, 4]``, ``gt_classes [B, N]`` (1-based, 0 = padding) and,
-        for the 3D centres, ``gt_boxes_cam [B, N, 7]`` and ``P2 [B, 3, 4]``. With
+        for the 3D centres, ``gt_boxes_cam [B, N, 7]`` and ``camera`` (its P2). With
         ``n_b`` the positive anchors of frame b, ``P = mean_b max(n_b, 1)`` and
         ``Q = mean_b sum_{pos of b} c*`` (``c*`` the centerness target; ``Q = 1`` if
         below 1e-12), both averaged over the processes too (see ``sync_normalizer``),
@@ -354,7 +354,7 @@ class Aux2DHead(nn.Module):
                 lab = batch["gt_classes"][b][valid].to(anchors.device) - 1
                 centre = (gt[:, :2] + gt[:, 2:]) * 0.5
                 points = (project_centres(batch["gt_boxes_cam"][b][valid].to(anchors),
-                                          batch["P2"][b].to(anchors), centre)
+                                          batch["camera"].P2[b].to(anchors), centre)
                           if cfg.use_3d_center else centre)
                 t_lab, t_box = self._targets(anchors, counts, gt, points, lab)
                 labels_all.append(t_lab)

@@ -505,23 +505,21 @@ def _clipped_box_2d(P: np.ndarray, corners: np.ndarray, near: float) -> Optional
     return np.concatenate([uv.min(0), uv.max(0)])
 
 
-def kitti_lines(boxes_lidar, scores, labels, class_names: Sequence[str], P2, crop, scale,
-                image_shape) -> list[str]:
+def kitti_lines(boxes_lidar, scores, labels, class_names: Sequence[str],
+                camera) -> list[str]:
     """Detections of one frame -> KITTI ``label_2`` lines (with the score column).
 
     Args:
         boxes_lidar ``[N, 7]``, scores ``[N]``, labels ``[N]`` (0-based into
             ``class_names``): :meth:`AnchorHead.detect`'s output (tensors or arrays).
-        P2: ``[3, 4]`` the camera matrix of the network input (after resize and crop).
-        crop: ``(top, left)`` of the crop in resized pixels; scale: the resize factor
-            (the batch's ``crop[b]``, ``scale[b]``).
-        image_shape: ``(H, W)`` of the original image.
+        camera: the frame's :class:`mononerd.geometry.Camera` (``batch["camera"][b]``):
+            the network input's P2, the crop and scale, the original image's (H, W).
 
     The camera box (bottom centre, h w l, ry) comes from
     :func:`mononerd.geometry.boxes_lidar_to_cam`, alpha from
     :func:`mononerd.geometry.ry_to_alpha`. The 2D box encloses the projected 3D corners
     in the **original** image: P2 with the crop and scale undone
-    (``P = A^-1 P2``, ``A = [[s, 0, -left], [0, s, -top], [0, 0, 1]]``), clipped to
+    (:meth:`mononerd.geometry.Camera.original_projection`), clipped to
     ``[0, W-1] x [0, H-1]`` (:func:`mononerd.geometry.boxes_to_2d`). A box partly
     behind the camera is first cut at the plane ``(P X)_3 = 0.01``. Boxes entirely
     behind that plane, or whose 2D box is empty after clipping (entirely outside the
@@ -538,11 +536,8 @@ def kitti_lines(boxes_lidar, scores, labels, class_names: Sequence[str], P2, cro
     boxes = np64(boxes_lidar).reshape(-1, 7)
     scores = np64(scores).reshape(-1)
     labels = np64(labels).reshape(-1).astype(np.int64)
-    top, left = np64(crop).reshape(2)
-    s = float(np64(scale).reshape(()))
-    H, W = (int(v) for v in np64(image_shape).reshape(2))
-    A = np.array([[s, 0.0, -left], [0.0, s, -top], [0.0, 0.0, 1.0]])
-    P = np.linalg.solve(A, np64(P2).reshape(3, 4))
+    H, W = camera.original_image_shape()
+    P = camera.original_projection()
 
     cam = boxes_lidar_to_cam(boxes)
     box2d, ok = boxes_to_2d(P, cam, (H, W))

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from mononerd.geometry import Camera
 from mononerd.ops import sample_frustum
 
 __all__ = ["depth_loss", "gaussian_window", "image_mask", "rgb_loss", "sdf_loss", "ssim",
@@ -100,12 +101,14 @@ def depth_loss(pred: Tensor, lidar: Tensor, near: float, far: float) -> Tensor:
     return _masked_item_mean(F.smooth_l1_loss(pred, lidar, reduction="none", beta=1.0), mask)
 
 
-def points_in_frustum(points: Tensor, valid: Tensor, proj: Tensor, image_size, depth_range,
-                      input_shape: Optional[Tensor] = None) -> Tensor:
-    """[B, P] bool: camera-frame points [B, P, 3] (``valid`` [B, P]) whose projection lies
-    in the frustum's pixel extent (and the image part ``input_shape``) and whose depth
-    lies in ``depth_range``."""
-    hom = points @ proj[:, :, :3].transpose(1, 2) + proj[:, None, :, 3]
+def points_in_frustum(points: Tensor, valid: Tensor, camera: Camera, image_size,
+                      depth_range) -> Tensor:
+    """[B, P] bool: camera-frame points [B, P, 3] (``valid`` [B, P]) whose projection by
+    the camera's left view lies in the frustum's pixel extent ``image_size`` (and in the
+    image part ``camera.input_shape`` when the camera has it) and whose depth lies in
+    ``depth_range``."""
+    hom = camera.project(points)
+    input_shape = camera.input_shape
     z = points[..., 2]
     with torch.no_grad():
         u = hom[..., 0] / hom[..., 2]
@@ -118,13 +121,13 @@ def points_in_frustum(points: Tensor, valid: Tensor, proj: Tensor, image_size, d
     return ok & torch.isfinite(u) & torch.isfinite(v)
 
 
-def sdf_loss(sdf: Tensor, points: Tensor, valid: Tensor, proj: Tensor, image_size,
-             depth_range, input_shape: Optional[Tensor] = None,
-             backend: str = "auto") -> Tensor:
-    """mean of sdf^2 at the LiDAR points inside the frustum. sdf [B, D, h, w], points
-    [B, P, 3] camera frame, valid [B, P] (the collate's padding mask)."""
-    ok = points_in_frustum(points, valid, proj, image_size, depth_range, input_shape)
-    s = sample_frustum(sdf[:, None], points.to(sdf.dtype), proj.to(sdf.dtype), image_size,
+def sdf_loss(sdf: Tensor, points: Tensor, valid: Tensor, camera: Camera, image_size,
+             depth_range, backend: str = "auto") -> Tensor:
+    """mean of sdf^2 at the LiDAR points inside the frustum (:func:`points_in_frustum`).
+    sdf [B, D, h, w], points [B, P, 3] camera frame, valid [B, P] (the collate's padding
+    mask)."""
+    ok = points_in_frustum(points, valid, camera, image_size, depth_range)
+    s = sample_frustum(sdf[:, None], points.to(sdf.dtype), camera.P2.to(sdf.dtype), image_size,
                        depth_range, backend=backend)[:, 0]
     return _masked_item_mean(s * s, ok)
 

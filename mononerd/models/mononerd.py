@@ -31,7 +31,7 @@ class MonoNeRD(nn.Module):
     Training mode: ``model(batch)`` -> ``{"loss": scalar, "losses": {name: detached
     weighted term}}`` with the rendering terms (``rgb``, ``depth``, ``sdf``, and
     ``right_rgb`` with the other view) and the detection terms (``cls``, ``loc``,
-    ``dir``, ``iou``); ``loss`` is their sum. Needs the batch keys ``image``, ``P2``,
+    ``dir``, ``iou``); ``loss`` is their sum. Needs the batch keys ``image``, ``camera``,
     ``gt_boxes_lidar``, ``gt_classes`` and those of :class:`Representation` (the
     engine's training dataset drops boxes with truncation >= ``data.max_truncation``,
     :func:`mononerd.engine.data.build_dataset`).
@@ -39,8 +39,8 @@ class MonoNeRD(nn.Module):
     Eval mode: ``{"detections": [per frame {"boxes_lidar" [N, 7], "scores" [N],
     "labels" [N] (0-based into ``data.classes``), "kitti_lines" list[str]}],
     "depth" [B, H, W], "rgb" [B, 3, H, W] (rendered at the input resolution; None
-    without the fields), "bev_density" [B, Y, X]}``. ``kitti_lines`` need ``crop``,
-    ``scale`` and ``image_shape`` in the batch (the camera of each sample).
+    without the fields), "bev_density" [B, Y, X]}``. ``kitti_lines`` use the batch's
+    ``camera`` (its crop, scale and original image shape).
 
     Feature imitation of a LiDAR teacher (LIGA-Stereo; optional, on when
     ``model.loss.imitation > 0``): ``teacher`` is any module, with its weights loaded by
@@ -54,7 +54,7 @@ class MonoNeRD(nn.Module):
 
     The 2D auxiliary head (optional, on when ``model.loss.aux_2d > 0``;
     :mod:`mononerd.models.aux2d`): ATSS 2D detection on the neck's context map, trained
-    on ``gt_boxes_2d`` (with ``gt_boxes_cam`` and ``P2`` for the projected 3D centres);
+    on ``gt_boxes_2d`` (with ``gt_boxes_cam`` and the camera's P2 for the projected 3D centres);
     its loss is the term ``aux_2d`` and eval adds ``"detections_2d"``: per frame
     ``boxes [N, 4]`` (x1, y1, x2, y2 in input-image pixels), ``scores``, ``labels``.
     """
@@ -104,8 +104,7 @@ class MonoNeRD(nn.Module):
         dets = self.head.detect(preds)
         for b, det in enumerate(dets):
             det["kitti_lines"] = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"],
-                                             self.class_names, batch["P2"][b], batch["crop"][b],
-                                             batch["scale"][b], batch["image_shape"][b])
+                                             self.class_names, batch["camera"][b])
         out = {"detections": dets, "depth": rep["depth"], "rgb": rep["rgb"],
                "bev_density": rep.get("bev_density")}
         if aux is not None:

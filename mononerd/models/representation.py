@@ -58,9 +58,10 @@ def init_weights(module: nn.Module, channels: int) -> None:
 class Representation(nn.Module):
     """The representation half of MonoNeRD, built from a :class:`ModelConfig`.
 
-    ``forward(batch)`` takes the keys ``image``, ``P2`` (and for the losses in
-    training ``image_raw``, ``depth``, ``points_rect``, ``points_mask``,
-    ``input_shape``; ``P3`` / ``image_right_raw`` for the other view) and returns a
+    ``forward(batch)`` takes the keys ``image``, ``camera`` (a
+    :class:`mononerd.geometry.Camera`: P2, its ``input_shape`` for the losses and P3
+    for the other view; and for the losses in training ``image_raw``, ``depth``,
+    ``points_rect``, ``points_mask``; ``image_right_raw`` for the other view) and returns a
     dict: ``volume`` [B, C, Z / pool_z, Y, X]; ``rgb`` [B, 3, H, W] and ``depth``
     [B, H, W] (None without fields); ``losses`` {name: weighted term} in training;
     ``bev_density`` [B, Y, X] (the voxel density summed over height) in eval;
@@ -100,7 +101,8 @@ class Representation(nn.Module):
 
     def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
         cfg, backend = self.cfg, self.cfg.ops_backend
-        image, P2 = batch["image"], batch["P2"]
+        image, camera = batch["image"], batch["camera"]
+        P2 = camera.P2
         B = image.shape[0]
         out: dict[str, Any] = {"rgb": None, "depth": None, "losses": {}}
         if cfg.loss.aux_2d:
@@ -120,7 +122,7 @@ class Representation(nn.Module):
         sdf, features = self.sdf_field(frustum)
         colour = self.rgb_field(features)
         beta = self.beta()
-        out["rgb"], out["depth"] = render_own_view(colour, sdf, beta, t, P2, self.stride,
+        out["rgb"], out["depth"] = render_own_view(colour, sdf, beta, t, camera, self.stride,
                                                    cfg.render.background_rgb, backend)
         density = sdf_to_density(sdf, beta)[:, None]                    # [B, 1, D, h, w]
         gate = density if cfg.voxel.density_gate else None
@@ -139,7 +141,8 @@ class Representation(nn.Module):
         w, fr, backend = self.cfg.loss, self.cfg.frustum, self.cfg.ops_backend
         losses: dict[str, Tensor] = {}
         H, W = batch["image"].shape[-2:]
-        mask = image_mask(batch["input_shape"], H, W)
+        camera = batch["camera"]
+        mask = image_mask(camera.input_shape, H, W)
         if w.rgb:
             losses["rgb"] = w.rgb * rgb_loss(out["rgb"], batch["image_raw"], mask,
                                              window=w.ssim_window, sigma=w.ssim_sigma)
@@ -147,11 +150,10 @@ class Representation(nn.Module):
             losses["depth"] = w.depth * depth_loss(out["depth"], batch["depth"], fr.near, fr.far)
         if w.sdf:
             pts = batch["points_rect"][..., :3]
-            losses["sdf"] = w.sdf * sdf_loss(sdf, pts, batch["points_mask"], batch["P2"],
-                                             image_size, depth_range, batch["input_shape"],
-                                             backend)
+            losses["sdf"] = w.sdf * sdf_loss(sdf, pts, batch["points_mask"], camera,
+                                             image_size, depth_range, backend)
         if self.cfg.render.other_view and w.right_rgb:
-            rgb_r, _ = render_other_view(colour, density, t, batch["P2"], batch["P3"],
+            rgb_r, _ = render_other_view(colour, density, t, camera,
                                          image_size, depth_range, self.stride,
                                          self.cfg.render.background_rgb, backend)
             losses["right_rgb"] = w.right_rgb * rgb_loss(rgb_r, batch["image_right_raw"], mask,

@@ -89,8 +89,8 @@ def test_full_size_sample(tmp_path):
     s = ds[0]
     assert s["image"].shape == (3, 320, 1248) and s["image"].dtype == torch.float32
     assert s["image_raw"].shape == (3, 320, 1248) and s["image_right"].shape == (3, 320, 1248)
-    assert s["crop"].tolist() == [55, 0] and s["input_shape"].tolist() == [320, 1242]
-    assert s["image_shape"].tolist() == [375, 1242]
+    assert s["camera"].crop.tolist() == [55, 0] and s["camera"].input_shape.tolist() == [320, 1242]
+    assert s["camera"].image_shape.tolist() == [375, 1242]
     # the crop keeps the bottom rows: raw pixels equal the file's, padding is zero
     img = np.asarray(Image.open(tmp_path / "training" / "image_2" / "000000.png"))
     np.testing.assert_allclose(
@@ -104,9 +104,9 @@ def test_full_size_sample(tmp_path):
     calib = read_calib(tmp_path / "training" / "calib" / "000000.txt")
     pts = np.array([[1.0, 1.5, 20.0], [-4.0, 0.5, 8.0]])
     uv0, _ = project_points(calib.P2, pts)
-    uv1, _ = project_points(s["P2"].double().numpy(), pts)
+    uv1, _ = project_points(s["camera"].P2.double().numpy(), pts)
     np.testing.assert_allclose(uv1, uv0 - [0, 55], atol=1e-3)
-    assert s["P3"][0, 3] == pytest.approx(calib.P3[0, 3], rel=1e-6)
+    assert s["camera"].P3[0, 3] == pytest.approx(calib.P3[0, 3], rel=1e-6)
 
 
 def test_classes_mapping_and_dontcare(tmp_path):
@@ -147,7 +147,7 @@ def test_points_and_sparse_depth(tmp_path):
     assert depth[depth > 0].min() > 2.0 and depth.max() < 59.6
     assert (depth[:, 1242:] == 0).all()
     # every filled pixel holds the nearest point projecting there
-    uv, z = project_points(s["P2"].double().numpy(), rect[:, :3])
+    uv, z = project_points(s["camera"].P2.double().numpy(), rect[:, :3])
     col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
     ok = (z > 2) & (z < 59.6) & (col >= 0) & (col < 1242) & (row >= 0) & (row < 320)
     ref = np.zeros_like(depth)
@@ -194,12 +194,13 @@ def test_collate_batches(tmp_path):
     ds_val = KittiDataset(root, "val", preprocess=cfg)
     assert len(ds) == 2 and len(ds_val) == 2
     samples = [ds[0], ds[1]]
-    assert samples[0]["crop"].tolist() == [32, 32]
+    assert samples[0]["camera"].crop.tolist() == [32, 32]
     batch = collate_kitti(samples)
     assert batch["image"].shape == (2, 3, 64, 256)
     assert batch["image_right_raw"].shape == (2, 3, 64, 256)
     assert batch["depth"].shape == (2, 64, 256)
-    assert batch["P2"].shape == (2, 3, 4) and batch["scale"].tolist() == [1.0, 1.0]
+    assert batch["camera"].P2.shape == (2, 3, 4) and batch["camera"].scale.tolist() == [1.0, 1.0]
+    assert batch["camera"].P3.shape == (2, 3, 4) and batch["camera"].crop.shape == (2, 2)
     n = [s["gt_boxes_cam"].shape[0] for s in samples]
     assert batch["num_gt"].tolist() == n
     assert batch["gt_boxes_cam"].shape == (2, max(n), 7)
@@ -225,7 +226,7 @@ def test_synthetic_labels_through_the_reader(tmp_path):
     S.make_synthetic(root, frames=2, seed=4, size=(96, 320), workers=1, progress=False)
     ds = KittiDataset(root, "train", preprocess=PreprocessConfig(crop_height=None, max_width=None))
     s = ds[0]
-    assert s["image"].shape == (3, 96, 320) and s["crop"].tolist() == [0, 0]
+    assert s["image"].shape == (3, 96, 320) and s["camera"].crop.tolist() == [0, 0]
     fr = S.render_frame(0, seed=4, config=S.SyntheticConfig(size=(96, 320)))
     np.testing.assert_allclose(
         s["image_raw"].permute(1, 2, 0).numpy(), fr.image_2 / 255.0, atol=1e-6
@@ -242,12 +243,12 @@ def test_scale_for_waymo_like_sizes(tmp_path):
     cfg = PreprocessConfig(scale=0.5, crop_height=48, max_width=80, pad_multiple=32)
     s = KittiDataset(tmp_path, "train", preprocess=cfg)[0]
     # 128 x 192 -> 64 x 96 -> bottom 48 rows, centre 80 columns -> padded 64 x 96
-    assert s["input_shape"].tolist() == [48, 80] and s["image"].shape == (3, 64, 96)
-    assert s["crop"].tolist() == [16, 8] and s["scale"] == 0.5
+    assert s["camera"].input_shape.tolist() == [48, 80] and s["image"].shape == (3, 64, 96)
+    assert s["camera"].crop.tolist() == [16, 8] and s["camera"].scale == 0.5
     calib = read_calib(tmp_path / "training" / "calib" / "000000.txt")
     pts = np.array([[1.0, 1.5, 20.0]])
     uv0, _ = project_points(calib.P2, pts)
-    uv1, _ = project_points(s["P2"].double().numpy(), pts)
+    uv1, _ = project_points(s["camera"].P2.double().numpy(), pts)
     np.testing.assert_allclose(uv1, uv0 * 0.5 - [8, 16], atol=1e-3)
 
 
@@ -356,7 +357,8 @@ def test_fov_points_keeps_the_points_the_camera_sees(tmp_path):
     _write_kitti(tmp_path)
     full = KittiDataset(tmp_path, "train")[0]
     fov = KittiDataset(tmp_path, "train", preprocess=PreprocessConfig(fov_points=True))[0]
-    uv, z = project_points(full["P2"].double().numpy(), full["points_rect"].double().numpy()[:, :3])
+    uv, z = project_points(full["camera"].P2.double().numpy(),
+                           full["points_rect"].double().numpy()[:, :3])
     col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
     keep = (z > 0) & (col >= 0) & (col < 1242) & (row >= 0) & (row < 320)
     assert 0 < keep.sum() < len(keep)

@@ -64,8 +64,8 @@ class StubModel(nn.Module):
             boxes = batch["gt_boxes_cam"][i, :n].double().clone()
             boxes[:, :3] += pred[i].double()
             cls = batch["gt_classes"][i, :n] - 1
-            top, left = batch["crop"][i].tolist()
-            scale = float(batch["scale"][i])
+            top, left = batch["camera"].crop[i].tolist()
+            scale = float(batch["camera"].scale[i])
             b2d = (batch["gt_boxes_2d"][i, :n].double()
                    + torch.tensor([left, top, left, top], dtype=torch.float64)) / scale
             alpha = batch["gt_alpha"][i, :n]

@@ -7,6 +7,7 @@ import torch
 
 from mononerd.config import load_config
 from mononerd.data import KittiDataset, PreprocessConfig, collate_kitti
+from mononerd.geometry import Camera
 
 # a few planes, small images, narrow layers: the KITTI architecture at toy size
 TINY = {
@@ -65,7 +66,7 @@ def select(batch: dict, i: int) -> dict:
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
             out[k] = v[i : i + 1]
-        elif isinstance(v, list):
+        elif isinstance(v, (list, Camera)):
             out[k] = v[i : i + 1]
         else:
             out[k] = v

@@ -10,6 +10,7 @@ import torch
 from conftest import make_batch, select, tiny_config
 
 from mononerd.config import Aux2DConfig, load_config
+from mononerd.geometry import Camera
 from mononerd.models import MonoNeRD, count_parameters
 from mononerd.models.aux2d import (
     FPN,
@@ -176,7 +177,7 @@ def _gt_batch(boxes, classes):
             gt[b, : len(bx)] = torch.tensor(bx)
             cl[b, : len(c)] = torch.tensor(c)
     return {"gt_boxes_2d": gt, "gt_classes": cl, "gt_boxes_cam": torch.zeros(B, N, 7),
-            "P2": torch.eye(3, 4).expand(B, 3, 4)}
+            "camera": Camera(torch.eye(3, 4).expand(B, 3, 4))}
 
 
 def test_loss_values_by_hand():

@@ -10,6 +10,7 @@ import torch
 from mononerd.config import AnchorConfig, HeadConfig, LossConfig, VoxelConfig
 from mononerd.data.kitti_format import parse_label_lines
 from mononerd.geometry import (
+    Camera,
     boxes_cam_to_lidar,
     boxes_to_2d,
     crop_projection,
@@ -331,7 +332,7 @@ def test_loss_without_gt_and_empty_kitti_lines():
     assert terms["num_pos"] == 0 and terms["loc"] == 0 and terms["iou"] == 0
     assert torch.isfinite(total) and total > 0
     total.backward()
-    assert kitti_lines(np.zeros((0, 7)), [], [], ("Car",), P2, (0, 0), 1.0, (375, 1242)) == []
+    assert kitti_lines(np.zeros((0, 7)), [], [], ("Car",), _camera(P2)) == []
 
 
 def _random_case(seed=0):
@@ -440,13 +441,19 @@ def _parse(lines):
     return parse_label_lines(lines, require_score=True)
 
 
+def _camera(P, image_shape=(375, 1242)):
+    """An uncropped, unscaled camera of the original image (float64 P)."""
+    return Camera(torch.tensor(P), crop=torch.tensor([0, 0]), scale=torch.tensor(1.0),
+                  image_shape=torch.tensor(image_shape))
+
+
 def test_kitti_lines_round_trip_uncropped():
     cam = _cam_boxes()
     lidar = boxes_cam_to_lidar(cam)
     scores, labels = np.array([0.9, 0.5, 0.25]), np.array([0, 1, 2])
     names = ("Car", "Pedestrian", "Cyclist")
     lines = kitti_lines(torch.tensor(lidar, dtype=torch.float32), torch.tensor(scores),
-                        torch.tensor(labels), names, P2, (0, 0), 1.0, (375, 1242))
+                        torch.tensor(labels), names, _camera(P2))
     anno = _parse(lines)
     assert list(anno["name"]) == list(names)
     np.testing.assert_allclose(anno["location"], cam[:, :3], atol=0.006)
@@ -465,12 +472,13 @@ def test_kitti_lines_undo_crop_and_scale():
     cam = _cam_boxes()
     lidar = boxes_cam_to_lidar(cam)
     args = (np.ones(3), np.zeros(3), ("Car",))
-    ref = _parse(kitti_lines(lidar, *args, P2, (0, 0), 1.0, (375, 1242)))
+    ref = _parse(kitti_lines(lidar, *args, _camera(P2)))
     top, left, scale = 55, 31, 0.5
     P2c = crop_projection(P2, top, left, scale)
-    got = _parse(kitti_lines(lidar, *args, torch.tensor(P2c, dtype=torch.float32),
-                             torch.tensor([top, left]), torch.tensor(scale),
-                             torch.tensor([375, 1242])))
+    got = _parse(kitti_lines(lidar, *args, Camera(torch.tensor(P2c, dtype=torch.float32),
+                                                  crop=torch.tensor([top, left]),
+                                                  scale=torch.tensor(scale),
+                                                  image_shape=torch.tensor([375, 1242]))))
     np.testing.assert_allclose(got["bbox"], ref["bbox"], atol=0.02)
     np.testing.assert_allclose(got["location"], ref["location"], atol=1e-9)
 
@@ -480,8 +488,8 @@ def test_kitti_lines_drops_invisible_and_clips_partial():
                     [-60.0, 1.6, 5.0, 1.5, 1.6, 3.9, 0.0],     # far left, outside the image
                     [2.0, 1.6, 0.5, 1.5, 1.6, 3.9, 0.0],       # partly behind the camera
                     [1.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0]])     # visible
-    lines = kitti_lines(boxes_cam_to_lidar(cam), np.ones(4), np.zeros(4), ("Car",), P2, (0, 0),
-                        1.0, (375, 1242))
+    lines = kitti_lines(boxes_cam_to_lidar(cam), np.ones(4), np.zeros(4), ("Car",),
+                        _camera(P2))
     anno = _parse(lines)
     assert len(lines) == 2
     np.testing.assert_allclose(anno["location"], cam[2:, :3], atol=0.006)

@@ -317,6 +317,7 @@ def test_eval_outputs_and_other_view(tiny_data):
 def test_other_view_of_the_own_camera_is_the_own_view(tiny_data):
     """Rendering the left frustum from the left camera through sample_frustum gives
     the own-view rendering (the samples land on the frustum's own grid points)."""
+    from mononerd.geometry import Camera
     from mononerd.models.rendering import render_other_view, render_own_view
     from mononerd.ops import sdf_to_density
 
@@ -328,10 +329,11 @@ def test_other_view_of_the_own_camera_is_the_own_view(tiny_data):
     rgb = torch.rand(B, 3, D, h, w, dtype=torch.float64)
     sdf = torch.randn(B, D, h, w, dtype=torch.float64)
     beta = torch.tensor(0.5, dtype=torch.float64)
-    own_rgb, own_depth = render_own_view(rgb, sdf, beta, t, P2, 4)
+    camera = Camera(P2, P3=P2)
+    own_rgb, own_depth = render_own_view(rgb, sdf, beta, t, camera, 4)
     size, dr = frustum_extent(h, w, 4, 2.0, 12.0, D)
     density = sdf_to_density(sdf, beta)[:, None]
-    o_rgb, o_depth = render_other_view(rgb, density, t, P2, P2, size, dr, 4)
+    o_rgb, o_depth = render_other_view(rgb, density, t, camera, size, dr, 4)
     torch.testing.assert_close(o_rgb, own_rgb, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(o_depth, own_depth, rtol=1e-9, atol=1e-9)
 
