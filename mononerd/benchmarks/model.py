@@ -125,13 +125,12 @@ def fused_share(call) -> float:
 
 def stage_times(name: str, backend: str, quick: bool) -> dict[str, float]:
     """Forward + backward seconds of each stage on its own (its input detached)."""
+    from mononerd.models.frustum import pixel_extent
     from mononerd.models.rendering import render_own_view
-    from mononerd.models.voxels import frustum_extent
     from mononerd.ops import sdf_to_density
 
     model, batch = _model(name, backend, quick)
-    rep, cfg = model.representation, model.cfg.model
-    fr = cfg.frustum
+    rep = model.representation
 
     def leaf(x):
         return x.detach().requires_grad_(True)
@@ -145,8 +144,7 @@ def stage_times(name: str, backend: str, quick: bool) -> dict[str, float]:
 
     times: dict[str, float] = {}
     times["backbone"], feat = run(rep.backbone, batch["image"])
-    t = rep.planes(1, "cpu")
-    s = (t[:, :-1] - fr.near) / (fr.far - fr.near)
+    t, s, dr = rep.planes(1, "cpu")
     def fields(x):
         sdf, features = rep.sdf_field(rep.frustum(x, s))
         return sdf, features, rep.rgb_field(features)
@@ -157,7 +155,7 @@ def stage_times(name: str, backend: str, quick: bool) -> dict[str, float]:
                                                              batch["camera"], 4, 1.0, backend),
                                 colour, sdf)
     h, w = sdf.shape[-2:]
-    size, dr = frustum_extent(h, w, 4, fr.near, fr.far, fr.num_planes)
+    size = pixel_extent(h, w, 4)
     times["voxel sampling"], vol = run(
         lambda f, d: rep.voxels.sample(f, sdf_to_density(d, rep.beta())[:, None],
                                        batch["camera"].P2, size, dr, backend), features, sdf)

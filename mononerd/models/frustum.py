@@ -1,11 +1,18 @@
 r"""Position-aware frustum (paper Sec. 3.2, Eqs. 6-7): lift F_2D [B, C, h, w] to a
 frustum F_P [B, C, D, h, w] over D depth planes.
 
-Depth planes: the boundaries are ``s = linspace(0, 1, D + 1)`` in normalised depth,
-``t = near + (far - near) s`` in metres. In training each boundary is jittered inside
-its bin (stratified sampling: uniformly between the neighbouring bin midpoints, one
-draw per batch item shared by all pixels); evaluation uses the plain boundaries.
-Plane k sits at its lower boundary s_k / t_k and spans t_{k+1} - t_k.
+Depth planes (:func:`plane_layout`, the one place that turns ``num_planes``, ``near``
+and ``far`` into planes): the boundaries are ``linspace(0, 1, D + 1)`` in normalised
+depth, ``t = near + (far - near) linspace(0, 1, D + 1)`` in metres. In training each
+boundary is jittered inside its bin (stratified sampling: uniformly between the
+neighbouring bin midpoints, one draw per batch item shared by all pixels); evaluation
+uses the plain boundaries. Plane k sits at its lower boundary t_k and spans
+t_{k+1} - t_k; its normalised depth is ``s_k = (t_k - near) / (far - near)``.
+
+Frustum pixel (i, j) is input pixel (stride i, stride j), so the fused sampling ops'
+``image_size`` (the align-corners pixel extent) is ``(stride (h - 1) + 1, stride (w - 1)
++ 1)`` (:func:`pixel_extent`) and their ``depth_range`` is the un-jittered
+``(t_0, t_{D-1}) = (near, near + (far - near) (D - 1) / D)``.
 
 QKV lifting, as the authors code it: the query of frustum sample (u, v, s) is
 :math:`Q = W_q [u', v', s] + b_q` (u' = u/w 2 - 1, v' = v/h 2 - 1 at feature
@@ -32,14 +39,14 @@ so the variant cannot run there.)
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-__all__ = ["PositionAwareFrustum", "plane_boundaries", "qkv_frustum_reference",
-           "normalised_pixel_grid"]
+__all__ = ["PlaneLayout", "PositionAwareFrustum", "normalised_pixel_grid", "pixel_extent",
+           "plane_boundaries", "plane_layout", "qkv_frustum_reference"]
 
 
 def _lift(k: Tensor, v: Tensor, s: Tensor) -> Tensor:
@@ -63,6 +70,39 @@ def plane_boundaries(batch: int, num_planes: int, jitter: bool,
     upper = torch.cat([mids, s[:, -1:]], dim=1)
     u = torch.rand(batch, num_planes + 1, generator=generator, device="cpu").to(s.device)
     return lower + (upper - lower) * u
+
+
+class PlaneLayout(NamedTuple):
+    """The depth planes of a batch (:func:`plane_layout`).
+
+    ``boundaries`` t [B, D + 1] in metres; ``positions`` s [B, D], the normalised depth
+    ``(t_k - near) / (far - near)`` of each plane's lower boundary (the frustum's
+    position input); ``depth_range`` ``(t_0, t_{D-1})`` of the un-jittered planes (the
+    fused sampling ops' argument)."""
+
+    boundaries: Tensor
+    positions: Tensor
+    depth_range: tuple[float, float]
+
+
+def plane_layout(batch: int, num_planes: int, near: float, far: float, jitter: bool,
+                 generator: Optional[torch.Generator] = None,
+                 device: Optional[torch.device] = None) -> PlaneLayout:
+    """The planes of ``num_planes`` bins over [near, far] metres (jittered with
+    ``jitter``, :func:`plane_boundaries`). ``positions`` are computed from the metric
+    boundaries, so they are the normalised depths of the float32 planes that are
+    rendered (up to one float32 ulp from the normalised draw)."""
+    t = near + (far - near) * plane_boundaries(batch, num_planes, jitter, generator, device)
+    s = (t[:, :-1] - near) / (far - near)
+    last = near + (far - near) * (num_planes - 1) / num_planes
+    return PlaneLayout(t, s, (float(near), float(last)))
+
+
+def pixel_extent(h: int, w: int, stride: int) -> tuple[float, float]:
+    """The fused sampling ops' ``image_size`` of a frustum of [h, w] pixels whose pixel
+    (i, j) is input pixel (stride i, stride j): the align-corners extent
+    ``(stride (h - 1) + 1, stride (w - 1) + 1)`` (not the input's size)."""
+    return float(stride * (h - 1) + 1), float(stride * (w - 1) + 1)
 
 
 def normalised_pixel_grid(h: int, w: int, device=None, dtype=torch.float32) -> Tensor:

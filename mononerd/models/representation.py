@@ -4,7 +4,7 @@ rendered RGB / depth and the rendering losses.
 Data flow for a batch (KITTI sizes in brackets, B frames)::
 
     image [B, 3, 320, 1248] --ImageBackbone--> F_2D [B, 32, 80, 312]
-      --PositionAwareFrustum (planes s [B, 72])--> F_P [B, 32, 72, 80, 312]
+      --PositionAwareFrustum (planes s [B, 72], plane_layout)--> F_P [B, 32, 72, 80, 312]
       --SDFField (f1)--> sdf [B, 72, 80, 312], V'' [B, 32, 72, 80, 312]
       --RGBField (f2)--> c [B, 3, 72, 80, 312];  density = sdf_to_density(sdf, beta)
       --volume_render--> RGB [B, 3, 320, 1248], depth [B, 320, 1248]   (L_rgb, L_depth)
@@ -26,10 +26,10 @@ from torch import Tensor, nn
 from mononerd.config import ModelConfig
 from mononerd.models.backbone import ImageBackbone, load_torchvision_resnet
 from mononerd.models.fields import LaplaceBeta, RGBField, SDFField
-from mononerd.models.frustum import PositionAwareFrustum, plane_boundaries
+from mononerd.models.frustum import PlaneLayout, PositionAwareFrustum, pixel_extent, plane_layout
 from mononerd.models.losses import depth_loss, image_mask, rgb_loss, sdf_loss
 from mononerd.models.rendering import render_other_view, render_own_view
-from mononerd.models.voxels import VoxelFeatures, frustum_extent
+from mononerd.models.voxels import VoxelFeatures
 from mononerd.ops import VoxelGrid, frustum_to_voxel, sdf_to_density
 
 __all__ = ["Representation", "init_weights", "voxel_grid"]
@@ -93,11 +93,11 @@ class Representation(nn.Module):
     def stride(self) -> int:
         return self.backbone.stride
 
-    def planes(self, batch: int, device) -> Tensor:
-        """Plane boundaries t [B, D + 1] in metres (jittered in training)."""
+    def planes(self, batch: int, device) -> PlaneLayout:
+        """The batch's depth planes (jittered in training), :func:`plane_layout`."""
         fr = self.cfg.frustum
-        s = plane_boundaries(batch, fr.num_planes, fr.jitter and self.training, device=device)
-        return fr.near + (fr.far - fr.near) * s
+        return plane_layout(batch, fr.num_planes, fr.near, fr.far,
+                            fr.jitter and self.training, device=device)
 
     def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
         cfg, backend = self.cfg, self.cfg.ops_backend
@@ -110,12 +110,9 @@ class Representation(nn.Module):
         else:
             feat = self.backbone(image)                                 # [B, C, h, w]
         h, w = feat.shape[-2:]
-        t = self.planes(B, image.device)
-        fr = cfg.frustum
-        s = (t[:, :-1] - fr.near) / (fr.far - fr.near)                  # plane positions
+        t, s, depth_range = self.planes(B, image.device)
         frustum = self.frustum(feat, s)                                 # [B, C, D, h, w]
-        image_size, depth_range = frustum_extent(h, w, self.stride, fr.near, fr.far,
-                                                 fr.num_planes)
+        image_size = pixel_extent(h, w, self.stride)
         if self.sdf_field is None:
             out["volume"] = self.voxels(frustum, None, P2, image_size, depth_range, backend)
             return out

@@ -8,10 +8,10 @@ times; the authors' ``rpn3d_convs``: bias, no norm) and AvgPool3d((4, 1, 1)) ove
 height: [B, C, Z, Y, X] -> [B, C, Z / 4, Y, X].
 
 Sampling coordinates, consistent with the frustum actually built (the authors' code
-is not, see below): frustum column j is image column ``stride j`` and row i is image
-row ``stride i``, so the op's ``image_size`` (the align-corners extent) is
-``(stride (h - 1) + 1, stride (w - 1) + 1)``; plane k is at depth t_k (its lower
-boundary), so ``depth_range = (t_0, t_{D-1})``. The authors normalise u by the padded
+is not, see below): the op's ``image_size`` and ``depth_range`` are the frustum's
+(:func:`~mononerd.models.frustum.pixel_extent`,
+:func:`~mononerd.models.frustum.plane_layout`: column j is image column ``stride j``,
+plane k is at depth t_k). The authors normalise u by the padded
 image width (1247 instead of 1245 at KITTI size) and map plane k to k/71 of [near,
 far] while it sits at k/72 (0.8 m apart at the far end). In training, the stratified
 jitter moves each plane by up to half a bin; the voxels are sampled at the
@@ -27,17 +27,7 @@ from torch import Tensor, nn
 
 from mononerd.ops import VoxelGrid, frustum_to_voxel
 
-__all__ = ["VoxelFeatures", "frustum_extent"]
-
-
-def frustum_extent(h: int, w: int, stride: int, near: float, far: float,
-                   num_planes: int) -> tuple[tuple[float, float], tuple[float, float]]:
-    """(image_size, depth_range) arguments of the fused sampling ops for a frustum of
-    [D, h, w] whose pixel (i, j) is image pixel (stride i, stride j) and whose plane k
-    is at near + k (far - near) / D."""
-    image_size = (float(stride * (h - 1) + 1), float(stride * (w - 1) + 1))
-    last = near + (far - near) * (num_planes - 1) / num_planes
-    return image_size, (float(near), float(last))
+__all__ = ["VoxelFeatures"]
 
 
 class VoxelFeatures(nn.Module):

@@ -14,9 +14,14 @@ from conftest import freeze_norm_stats, make_batch, select, tiny_config
 from mononerd.config import config_to_dict, load_config, shipped_configs
 from mononerd.models import MonoNeRD, Representation, count_parameters
 from mononerd.models.backbone import Neck, ResNet, load_torchvision_resnet
-from mononerd.models.frustum import PositionAwareFrustum, plane_boundaries, qkv_frustum_reference
+from mononerd.models.frustum import (
+    PositionAwareFrustum,
+    pixel_extent,
+    plane_boundaries,
+    plane_layout,
+    qkv_frustum_reference,
+)
 from mononerd.models.losses import ssim
-from mononerd.models.voxels import frustum_extent
 
 # --------------------------------------------------------------------------- configs
 
@@ -90,23 +95,30 @@ def test_kitti_shapes_at_every_stage():
         image = torch.empty(1, 3, 320, 1248)
         feat = rep.backbone(image)
         assert feat.shape == (1, 32, 80, 312)
-        t = rep.planes(1, "meta")
-        frustum = rep.frustum(feat, (t[:, :-1] - 2.0) / 57.6)
+        t, s, depth_range = rep.planes(1, "meta")
+        frustum = rep.frustum(feat, s)
         assert frustum.shape == (1, 32, 72, 80, 312)
         sdf, features = rep.sdf_field(frustum)
         assert sdf.shape == (1, 72, 80, 312) and features.shape == (1, 32, 72, 80, 312)
         assert rep.rgb_field(features).shape == (1, 3, 72, 80, 312)
         P2 = torch.empty(1, 3, 4)
-        size, depth_range = frustum_extent(80, 312, 4, 2.0, 59.6, 72)
+        size = pixel_extent(80, 312, 4)
         v = rep.voxels.sample(features, sdf[:, None], P2, size, depth_range, backend="torch")
         assert v.shape == (1, 32, 20, 304, 288)
         assert rep.voxels.pool(rep.voxels.convs(v)).shape == (1, 32, 5, 304, 288)
 
 
 def test_frustum_extent_maps_pixels_and_planes():
-    size, (z0, z1) = frustum_extent(80, 312, 4, 2.0, 59.6, 72)
+    size = pixel_extent(80, 312, 4)
     assert size == (317.0, 1245.0)  # column j at u = 4 j: (W_img - 1) / (w - 1) = 4
-    assert z0 == 2.0 and z1 == pytest.approx(2.0 + 57.6 * 71 / 72)  # plane k at k/72
+    torch.manual_seed(0)
+    for jitter in (False, True):
+        t, s, (z0, z1) = plane_layout(3, 72, 2.0, 59.6, jitter)
+        assert z0 == 2.0 and z1 == pytest.approx(2.0 + 57.6 * 71 / 72)  # plane k at k/72
+        assert t.shape == (3, 73) and s.shape == (3, 72)
+        torch.testing.assert_close(s, (t[:, :-1] - 2.0) / 57.6)  # normalised plane depths
+        if not jitter:
+            assert torch.equal(t[0], 2.0 + 57.6 * torch.linspace(0, 1, 73))
 
 
 # --------------------------------------------------------------------------- backbone
@@ -331,7 +343,7 @@ def test_other_view_of_the_own_camera_is_the_own_view(tiny_data):
     beta = torch.tensor(0.5, dtype=torch.float64)
     camera = Camera(P2, P3=P2)
     own_rgb, own_depth = render_own_view(rgb, sdf, beta, t, camera, 4)
-    size, dr = frustum_extent(h, w, 4, 2.0, 12.0, D)
+    size, dr = pixel_extent(h, w, 4), plane_layout(1, D, 2.0, 12.0, False).depth_range
     density = sdf_to_density(sdf, beta)[:, None]
     o_rgb, o_depth = render_other_view(rgb, density, t, camera, size, dr, 4)
     torch.testing.assert_close(o_rgb, own_rgb, rtol=1e-9, atol=1e-9)
