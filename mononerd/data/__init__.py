@@ -3,6 +3,8 @@
 - :class:`KittiDataset` / :func:`collate_kitti` (``mononerd.data.kitti``, needs torch)
 - :func:`make_synthetic` (``mononerd.data.synthetic``, NumPy only)
 - file formats and their errors (``mononerd.data.kitti_format``, NumPy only)
+- :func:`kitti_lines`: detections -> KITTI label lines (``mononerd.data.kitti_output``,
+  NumPy only)
 
 Names are imported lazily, so ``import mononerd.data.kitti_format`` (used by the
 evaluator) does not import torch.
@@ -20,6 +22,7 @@ _EXPORTS = {
     "make_synthetic": "mononerd.data.synthetic",
     "KittiFormatError": "mononerd.data.kitti_format",
     "Calibration": "mononerd.data.kitti_format",
+    "kitti_lines": "mononerd.data.kitti_output",
 }
 
 __all__ = sorted(_EXPORTS)

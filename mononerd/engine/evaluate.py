@@ -1,8 +1,8 @@
 """Evaluation of a model on a split (``mononerd eval``).
 
 :func:`evaluate_model` runs the model in eval mode over a split, writes one
-KITTI-format detection file per frame (``OUT/data/<id>.txt``, the detections'
-``kitti_lines``), scores them with the official KITTI protocol
+KITTI-format detection file per frame (``OUT/data/<id>.txt``, the detections as
+:func:`mononerd.data.kitti_output.kitti_lines`), scores them with the official KITTI protocol
 (:func:`mononerd.eval.kitti.evaluate`) and measures ``depth_mae``: the mean
 |rendered depth - LiDAR depth| (metres) over all pixels of the split that have a
 LiDAR depth in the depth range (``model.frustum.near .. far``).
@@ -60,6 +60,7 @@ def evaluate_model(
 
     from mononerd.data.kitti import collate_kitti
     from mononerd.data.kitti_format import parse_label_lines
+    from mononerd.data.kitti_output import kitti_lines
     from mononerd.engine.data import build_dataset, to_device
     from mononerd.eval.kitti import evaluate, load_annos
 
@@ -93,7 +94,9 @@ def evaluate_model(
                               leave=False):  # fmt: skip
                 out = model(to_device(batch, device))
                 for i, fid in enumerate(batch["frame_id"]):
-                    lines = [str(line) for line in out["detections"][i]["kitti_lines"]]
+                    det = out["detections"][i]
+                    lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"],
+                                        cfg.data.classes, batch["camera"][i])
                     ids.append(fid)
                     dt_annos.append(parse_label_lines(lines, f"<detections of {fid}>"))
                     if det_dir is not None:

@@ -62,6 +62,7 @@ def infer_frames(
     """Run ``model`` on each sample, write ``OUT/<id>.txt`` and the pictures;
     returns ``{frame_id: {"txt": path, "pictures": {kind: path}, "detections": n}}``."""
     from mononerd.data.kitti import collate_kitti
+    from mononerd.data.kitti_output import kitti_lines
     from mononerd.engine.pictures import save_frame_pictures
 
     out_dir = Path(out_dir)
@@ -71,7 +72,9 @@ def infer_frames(
         batch = collate_kitti([sample])
         out = predict(model, batch, device)
         fid = sample["frame_id"]
-        lines = [str(ln) for ln in out["detections"][0]["kitti_lines"]]
+        det = out["detections"][0]
+        lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"], cfg.data.classes,
+                            batch["camera"][0])
         txt = out_dir / f"{fid}.txt"
         txt.write_text("".join(ln + "\n" for ln in lines))
         pics = save_frame_pictures(out_dir, fid, batch, out, cfg) if pictures else {}

@@ -20,14 +20,13 @@ from typing import Any, Optional
 import numpy as np
 
 from mononerd.data.kitti_format import parse_label_lines
+from mononerd.data.kitti_output import BOX_EDGES, kitti_lines
 from mononerd.geometry import box_corners_cam, box_corners_lidar, project_points
 
 __all__ = ["CLASS_COLOURS", "loss_curve", "save_frame_pictures"]
 
 CLASS_COLOURS = {"Car": "#ff3b30", "Van": "#ff9500", "Pedestrian": "#34c759",
                  "Person_sitting": "#30d158", "Cyclist": "#0a84ff", "Truck": "#bf5af2"}  # fmt: skip
-_EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
-          (0, 4), (1, 5), (2, 6), (3, 7)]  # fmt: skip
 
 
 def _plt():
@@ -62,7 +61,7 @@ def _draw_boxes_cam(ax, boxes: np.ndarray, names, P: np.ndarray, style: str = "-
         if np.any(corners[k, :, 2] <= 0.1):
             continue
         uv, _ = project_points(P, corners[k])
-        for a, b in _EDGES:
+        for a, b in BOX_EDGES:
             ax.plot([uv[a, 0], uv[b, 0]], [uv[a, 1], uv[b, 1]], style, color=_colour(names[k]),
                     linewidth=1.2)  # fmt: skip
 
@@ -101,7 +100,9 @@ def save_frame_pictures(
     image = _np(sample["image_raw"][index]).transpose(1, 2, 0)[:in_h, :in_w].clip(0, 1)
     P2 = _np(camera.P2).astype(np.float64)
     det = output["detections"][index]
-    anno = parse_label_lines(list(det["kitti_lines"]), f"<detections of {frame_id}>")
+    lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"], cfg.data.classes,
+                        camera)
+    anno = parse_label_lines(lines, f"<detections of {frame_id}>")
     boxes_cam = np.concatenate([anno["location"], anno["dimensions"],
                                 anno["rotation_y"][:, None]], axis=1)  # fmt: skip
     names = [str(n) for n in anno["name"]]

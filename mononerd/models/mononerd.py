@@ -18,7 +18,7 @@ from torch import nn
 from mononerd.config import Config
 from mononerd.models.aux2d import Aux2DHead
 from mononerd.models.bev import BEVBackbone
-from mononerd.models.head import AnchorHead, kitti_lines
+from mononerd.models.head import AnchorHead
 from mononerd.models.imitation import FeatureImitation, inbox_mask
 from mononerd.models.representation import Representation
 
@@ -37,10 +37,10 @@ class MonoNeRD(nn.Module):
     :func:`mononerd.engine.data.build_dataset`).
 
     Eval mode: ``{"detections": [per frame {"boxes_lidar" [N, 7], "scores" [N],
-    "labels" [N] (0-based into ``data.classes``), "kitti_lines" list[str]}],
-    "depth" [B, H, W], "rgb" [B, 3, H, W] (rendered at the input resolution; None
-    without the fields), "bev_density" [B, Y, X]}``. ``kitti_lines`` use the batch's
-    ``camera`` (its crop, scale and original image shape).
+    "labels" [N] (0-based into ``data.classes``)}], "depth" [B, H, W], "rgb" [B, 3, H, W]
+    (rendered at the input resolution; None without the fields), "bev_density"
+    [B, Y, X]}``; :func:`mononerd.data.kitti_output.kitti_lines` writes a frame's
+    detections as KITTI label lines in the original image.
 
     Feature imitation of a LiDAR teacher (LIGA-Stereo; optional, on when
     ``model.loss.imitation > 0``): ``teacher`` is any module, with its weights loaded by
@@ -101,11 +101,7 @@ class MonoNeRD(nn.Module):
             terms.update({k: v for k, v in det_terms.items() if k in ("cls", "loc", "dir", "iou")})
             loss = det_total + sum(losses.values(), torch.zeros((), device=det_total.device))
             return {"loss": loss, "losses": terms}
-        dets = self.head.detect(preds)
-        for b, det in enumerate(dets):
-            det["kitti_lines"] = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"],
-                                             self.class_names, batch["camera"][b])
-        out = {"detections": dets, "depth": rep["depth"], "rgb": rep["rgb"],
+        out = {"detections": self.head.detect(preds), "depth": rep["depth"], "rgb": rep["rgb"],
                "bev_density": rep.get("bev_density")}
         if aux is not None:
             out["detections_2d"] = self.aux_2d.detect(aux, tuple(batch["image"].shape[-2:]))

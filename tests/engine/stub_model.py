@@ -14,7 +14,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mononerd.data.kitti_format import format_label_line
 from mononerd.geometry import boxes_cam_to_lidar
 
 
@@ -64,24 +63,12 @@ class StubModel(nn.Module):
             boxes = batch["gt_boxes_cam"][i, :n].double().clone()
             boxes[:, :3] += pred[i].double()
             cls = batch["gt_classes"][i, :n] - 1
-            top, left = batch["camera"].crop[i].tolist()
-            scale = float(batch["camera"].scale[i])
-            b2d = (batch["gt_boxes_2d"][i, :n].double()
-                   + torch.tensor([left, top, left, top], dtype=torch.float64)) / scale
-            alpha = batch["gt_alpha"][i, :n]
             scores = (score_base[i] * (1.0 - 0.01 * torch.arange(n))).clamp(0.01, 1.0)
-            lines = []
-            for k in range(n):
-                b = boxes[k].tolist()
-                lines.append(format_label_line(
-                    self.classes[int(cls[k])], 0.0, 0, float(alpha[k]), b2d[k].tolist(),
-                    b[3:6], b[0:3], b[6], float(scores[k])))
             dets.append({
                 "boxes_lidar": torch.from_numpy(
                     boxes_cam_to_lidar(boxes.numpy()).astype(np.float32)).reshape(-1, 7),
                 "scores": scores.float(),
                 "labels": cls,
-                "kitti_lines": lines,
             })
         bev = F.adaptive_avg_pool2d(f[:, :1].abs(), self.bev)[:, 0]
         return {"detections": dets, "depth": depth, "rgb": rgb, "bev_density": bev}

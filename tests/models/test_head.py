@@ -1,5 +1,5 @@
-"""Anchor head: anchors, assignment, box coder, losses, post-processing, KITTI lines,
-feature imitation."""
+"""Anchor head: anchors, assignment, box coder, losses, post-processing, feature
+imitation."""
 
 import math
 
@@ -8,14 +8,8 @@ import pytest
 import torch
 
 from mononerd.config import AnchorConfig, HeadConfig, LossConfig, VoxelConfig
-from mononerd.data.kitti_format import parse_label_lines
 from mononerd.geometry import (
-    Camera,
-    boxes_cam_to_lidar,
-    boxes_to_2d,
-    crop_projection,
     iou_3d_lidar,
-    ry_to_alpha,
 )
 from mononerd.models.detection_losses import direction_targets, sigmoid_focal_loss, smooth_l1
 from mononerd.models.head import (
@@ -25,7 +19,6 @@ from mononerd.models.head import (
     assign_targets,
     generate_anchors,
     iou_aligned_bev,
-    kitti_lines,
 )
 from mononerd.models.imitation import FeatureImitation, inbox_mask
 
@@ -324,7 +317,7 @@ def test_loss_drops_gt_outside_range_and_weight_zero():
     torch.testing.assert_close(total, terms["cls"] + terms["loc"])
 
 
-def test_loss_without_gt_and_empty_kitti_lines():
+def test_loss_without_gt():
     torch.manual_seed(0)
     head = _head(grid=(5, 6))
     preds = head(torch.randn(2, 64, 5, 6))
@@ -332,7 +325,6 @@ def test_loss_without_gt_and_empty_kitti_lines():
     assert terms["num_pos"] == 0 and terms["loc"] == 0 and terms["iou"] == 0
     assert torch.isfinite(total) and total > 0
     total.backward()
-    assert kitti_lines(np.zeros((0, 7)), [], [], ("Car",), _camera(P2)) == []
 
 
 def _random_case(seed=0):
@@ -426,75 +418,6 @@ def test_detect_threshold_nms_per_class_and_limits():
     assert head.detect(preds)[0]["labels"].tolist() == [0, 1]
     head.cfg.score_threshold = 0.95
     assert head.detect(preds)[0]["boxes_lidar"].shape == (0, 7)
-
-
-# ----------------------------------------------------------------- KITTI lines
-
-
-def _cam_boxes():
-    return np.array([[1.5, 1.6, 12.0, 1.5, 1.6, 3.9, 0.3],
-                     [-4.0, 1.7, 25.0, 1.7, 0.6, 0.8, -1.2],
-                     [3.0, 1.5, 8.0, 1.7, 0.6, 1.8, 2.9]])
-
-
-def _parse(lines):
-    return parse_label_lines(lines, require_score=True)
-
-
-def _camera(P, image_shape=(375, 1242)):
-    """An uncropped, unscaled camera of the original image (float64 P)."""
-    return Camera(torch.tensor(P), crop=torch.tensor([0, 0]), scale=torch.tensor(1.0),
-                  image_shape=torch.tensor(image_shape))
-
-
-def test_kitti_lines_round_trip_uncropped():
-    cam = _cam_boxes()
-    lidar = boxes_cam_to_lidar(cam)
-    scores, labels = np.array([0.9, 0.5, 0.25]), np.array([0, 1, 2])
-    names = ("Car", "Pedestrian", "Cyclist")
-    lines = kitti_lines(torch.tensor(lidar, dtype=torch.float32), torch.tensor(scores),
-                        torch.tensor(labels), names, _camera(P2))
-    anno = _parse(lines)
-    assert list(anno["name"]) == list(names)
-    np.testing.assert_allclose(anno["location"], cam[:, :3], atol=0.006)
-    np.testing.assert_allclose(anno["dimensions"], cam[:, 3:6], atol=0.006)
-    np.testing.assert_allclose(anno["rotation_y"], cam[:, 6], atol=0.006)
-    np.testing.assert_allclose(anno["alpha"], ry_to_alpha(cam[:, 6], cam[:, 0], cam[:, 2]),
-                               atol=0.006)
-    box2d, ok = boxes_to_2d(P2, cam, (375, 1242))
-    assert ok.all()
-    np.testing.assert_allclose(anno["bbox"], box2d, atol=0.006)
-    np.testing.assert_allclose(anno["score"], scores, atol=1e-4)
-    assert (anno["truncated"] == -1).all() and (anno["occluded"] == -1).all()
-
-
-def test_kitti_lines_undo_crop_and_scale():
-    cam = _cam_boxes()
-    lidar = boxes_cam_to_lidar(cam)
-    args = (np.ones(3), np.zeros(3), ("Car",))
-    ref = _parse(kitti_lines(lidar, *args, _camera(P2)))
-    top, left, scale = 55, 31, 0.5
-    P2c = crop_projection(P2, top, left, scale)
-    got = _parse(kitti_lines(lidar, *args, Camera(torch.tensor(P2c, dtype=torch.float32),
-                                                  crop=torch.tensor([top, left]),
-                                                  scale=torch.tensor(scale),
-                                                  image_shape=torch.tensor([375, 1242]))))
-    np.testing.assert_allclose(got["bbox"], ref["bbox"], atol=0.02)
-    np.testing.assert_allclose(got["location"], ref["location"], atol=1e-9)
-
-
-def test_kitti_lines_drops_invisible_and_clips_partial():
-    cam = np.array([[0.0, 1.6, -10.0, 1.5, 1.6, 3.9, 0.0],     # behind the camera
-                    [-60.0, 1.6, 5.0, 1.5, 1.6, 3.9, 0.0],     # far left, outside the image
-                    [2.0, 1.6, 0.5, 1.5, 1.6, 3.9, 0.0],       # partly behind the camera
-                    [1.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0]])     # visible
-    lines = kitti_lines(boxes_cam_to_lidar(cam), np.ones(4), np.zeros(4), ("Car",),
-                        _camera(P2))
-    anno = _parse(lines)
-    assert len(lines) == 2
-    np.testing.assert_allclose(anno["location"], cam[2:, :3], atol=0.006)
-    x1, y1, x2, y2 = anno["bbox"][0]
-    assert x2 == pytest.approx(1241) and y2 == pytest.approx(374) and x1 < x2 and y1 < y2
 
 
 # ----------------------------------------------------------------- training

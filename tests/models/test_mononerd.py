@@ -6,6 +6,7 @@ import torch
 from conftest import freeze_norm_stats, make_batch, select, tiny_config
 
 from mononerd.data.kitti_format import parse_label_lines
+from mononerd.data.kitti_output import kitti_lines
 from mononerd.models import MonoNeRD
 from mononerd.ops import iou_bev
 
@@ -30,11 +31,13 @@ def test_training_and_eval_outputs(tiny_data):
         ev = model(batch)
     assert ev["depth"].shape == (2, 64, 192) and ev["rgb"].shape == (2, 3, 64, 192)
     assert ev["bev_density"].shape == (2, 24, 30)
-    for det in ev["detections"]:
+    for b, det in enumerate(ev["detections"]):
         n = len(det["scores"])
         assert det["boxes_lidar"].shape == (n, 7) and det["labels"].shape == (n,)
-        assert len(det["kitti_lines"]) <= n
-        anno = parse_label_lines(det["kitti_lines"], "<dets>", require_score=True)
+        lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"], ("Car",),
+                            batch["camera"][b])
+        assert len(lines) <= n
+        anno = parse_label_lines(lines, "<dets>", require_score=True)
         assert set(anno["name"]) <= {"Car"}
 
 
@@ -93,8 +96,11 @@ def test_batch_of_two_equals_two_batches_of_one(tiny_data):
         a, b = both["detections"][i], one["detections"][0]
         torch.testing.assert_close(a["scores"], b["scores"], rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(a["boxes_lidar"], b["boxes_lidar"], rtol=1e-4, atol=1e-4)
-        assert a["kitti_lines"] == b["kitti_lines"] or len(a["kitti_lines"]) == len(
-            b["kitti_lines"])
+        la = kitti_lines(a["boxes_lidar"], a["scores"], a["labels"], ("Car",),
+                         batch["camera"][i])
+        lb = kitti_lines(b["boxes_lidar"], b["scores"], b["labels"], ("Car",),
+                         select(batch, i)["camera"][0])
+        assert la == lb or len(la) == len(lb)
     model.train()
     freeze_norm_stats(model)
     two = model(batch)["losses"]
@@ -144,3 +150,19 @@ def test_feature_imitation_of_a_teacher(tiny_data):
         opt.step()
     assert float(model(batch)["losses"]["imitation"]) < first
     assert teacher.bev.grad is None
+
+
+def test_models_do_not_import_the_data_layer():
+    """The detector returns boxes, scores and labels; file formats (KITTI lines) are the
+    data layer's: no module of mononerd.models imports mononerd.data, even lazily."""
+    import ast
+    from pathlib import Path
+
+    import mononerd.models
+
+    for path in Path(mononerd.models.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n == "mononerd.data" or n.startswith("mononerd.data.")
+                           for n in names), f"{path.name} imports {names}"
