@@ -19,8 +19,8 @@ import torch
 
 from mononerd.config import Config
 
-__all__ = ["ModelFactory", "build_model", "build_teacher", "resolve_model_factory",
-           "seed_everything"]
+__all__ = ["ModelFactory", "build_model", "build_teacher", "load_pretrained_backbone",
+           "resolve_model_factory", "seed_everything"]
 
 ModelFactory = Callable[[Config], torch.nn.Module]
 DEFAULT_MODEL = "mononerd.models:MonoNeRD"
@@ -56,7 +56,28 @@ def build_model(
     function of the seed."""
     seed_everything(cfg.train.seed if seed is None else seed)
     build = resolve_model_factory(factory)
-    return build(cfg) if teacher is None else build(cfg, teacher=teacher)
+    model = build(cfg) if teacher is None else build(cfg, teacher=teacher)
+    load_pretrained_backbone(model, cfg)
+    return model
+
+
+def load_pretrained_backbone(model: torch.nn.Module, cfg: Config) -> Optional[dict]:
+    """Load ``cfg.model.backbone.pretrained`` (a torchvision ``resnet34`` state dict) into
+    ``model.representation.backbone.resnet`` where the shapes match
+    (:func:`mononerd.models.backbone.load_torchvision_resnet`; returns its report, None
+    when no file is set). A model without that ResNet raises ValueError."""
+    path = cfg.model.backbone.pretrained
+    if not path:
+        return None
+    resnet = getattr(getattr(getattr(model, "representation", None), "backbone", None),
+                     "resnet", None)
+    if resnet is None:
+        raise ValueError(f"model.backbone.pretrained = {path!r}: the model "
+                         f"{type(model).__name__} has no representation.backbone.resnet "
+                         "to load it into")
+    from mononerd.models.backbone import load_torchvision_resnet
+
+    return load_torchvision_resnet(resnet, path)
 
 
 def build_teacher(cfg: Config, factory: Union[str, ModelFactory], device=None) -> torch.nn.Module:

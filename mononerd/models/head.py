@@ -32,13 +32,13 @@ The detections become KITTI label lines outside the model
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Mapping, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mononerd.config import AnchorConfig, HeadConfig, LossConfig, VoxelConfig
+from mononerd.config import AnchorConfig, HeadConfig, ModelConfig
 from mononerd.models.detection_losses import (
     direction_targets,
     limit_period,
@@ -254,17 +254,22 @@ class AnchorHead(nn.Module):
     """LIGA-Stereo ``DetHead``: towers, output convs, losses, post-processing.
 
     Args:
-        head: towers (``num_convs`` x (3x3 conv no bias + GN(32)/BN + ReLU), separate for
-            cls and box), anchors, direction classifier, post-processing.
-        loss: the detection weights ``cls``, ``loc``, ``dir``, ``iou``, ``code_weights``,
-            ``focal_alpha``, ``focal_gamma``, ``smooth_l1_beta``.
-        voxel: the grid's x / y range (anchor positions) and x / y / z range (the GT
-            boxes kept for training).
+        head: the head's own section: towers (``num_convs`` x (3x3 conv no bias +
+            GN(32)/BN + ReLU), separate for cls and box), anchors, direction classifier,
+            post-processing.
         in_channels: BEV width (64).
         grid_shape: ``(Y, X)`` of the BEV map (304, 288 for KITTI).
+        point_range: ``(x0, y0, z0, x1, y1, z1)``, the voxel grid's range: its x / y
+            range places the anchors, and GT boxes without a corner inside it are
+            dropped in training.
+        weights: the weights of the terms ``cls``, ``loc``, ``dir``, ``iou`` (0 switches
+            a term off); ``code_weights``, ``focal_alpha``, ``focal_gamma``,
+            ``smooth_l1_beta``: as in :meth:`loss`.
         sync_normalizer: average the positive-anchor count over the processes when
             torch.distributed is initialised (the authors' ``dist_reduce_mean``); every
             process must then call :meth:`loss` together.
+
+    :meth:`from_config` maps a :class:`~mononerd.config.ModelConfig` to these arguments.
 
     Output convs: ``conv_cls`` 3x3 -> ``NA * C`` (bias ``-log(99)``, weights N(0, 0.1)),
     ``conv_box`` 3x3 -> ``NA * 7`` (weights N(0, 0.02), PyTorch's default bias),
@@ -274,17 +279,25 @@ class AnchorHead(nn.Module):
     ``conv_box``, ``conv_dir_cls``).
     """
 
-    def __init__(self, head: HeadConfig, loss: LossConfig, voxel: VoxelConfig,
-                 in_channels: int, grid_shape: tuple[int, int], *,
+    def __init__(self, head: HeadConfig, in_channels: int, grid_shape: tuple[int, int],
+                 point_range: Sequence[float], *,
+                 weights: Optional[Mapping[str, float]] = None,
+                 code_weights: Sequence[float] = (1.0,) * 7, focal_alpha: float = 0.25,
+                 focal_gamma: float = 2.0, smooth_l1_beta: float = 1.0 / 9.0,
                  sync_normalizer: bool = True):
         super().__init__()
-        self.cfg, self.loss_cfg = head, loss
+        self.cfg = head
+        self.weights = {"cls": 1.0, "loc": 0.5, "dir": 0.2, "iou": 1.0, **(weights or {})}
+        self.code_weights = tuple(code_weights)
+        self.focal_alpha, self.focal_gamma = focal_alpha, focal_gamma
+        self.smooth_l1_beta = smooth_l1_beta
         self.class_names = tuple(a.class_name for a in head.anchors)
         self.num_classes = C = len(head.anchors)
         self.grid_shape = (int(grid_shape[0]), int(grid_shape[1]))
         self.sync_normalizer = sync_normalizer
-        self.range = (voxel.x[0], voxel.y[0], voxel.z[0], voxel.x[1], voxel.y[1], voxel.z[1])
-        grid = generate_anchors(head.anchors, voxel.x, voxel.y, self.grid_shape)  # [Y,X,C,R,7]
+        self.range = tuple(point_range)
+        x_range, y_range = (self.range[0], self.range[3]), (self.range[1], self.range[4])
+        grid = generate_anchors(head.anchors, x_range, y_range, self.grid_shape)  # [Y,X,C,R,7]
         self.num_rotations = R = grid.shape[3]
         self.num_anchors_per_location = NA = C * R
         self.register_buffer("anchors", grid.reshape(-1, 7), persistent=False)
@@ -305,6 +318,18 @@ class AnchorHead(nn.Module):
         nn.init.normal_(self.conv_cls.weight, std=0.1)
         nn.init.normal_(self.conv_box.weight, std=0.02)
         nn.init.constant_(self.conv_cls.bias, -math.log((1 - 0.01) / 0.01))
+
+    @classmethod
+    def from_config(cls, model: ModelConfig, in_channels: int, grid_shape: tuple[int, int],
+                    **kwargs) -> AnchorHead:
+        """The head of a model config: ``model.head``, the detection weights of
+        ``model.loss`` and the range of ``model.voxel``."""
+        v, lc = model.voxel, model.loss
+        return cls(model.head, in_channels, grid_shape,
+                   (v.x[0], v.y[0], v.z[0], v.x[1], v.y[1], v.z[1]),
+                   weights={"cls": lc.cls, "loc": lc.loc, "dir": lc.dir, "iou": lc.iou},
+                   code_weights=lc.code_weights, focal_alpha=lc.focal_alpha,
+                   focal_gamma=lc.focal_gamma, smooth_l1_beta=lc.smooth_l1_beta, **kwargs)
 
     # ------------------------------------------------------------------ forward
     def forward(self, features: Tensor) -> dict[str, Tensor]:
@@ -371,7 +396,7 @@ class AnchorHead(nn.Module):
         sum; a term with weight 0 is not computed and reported as 0), detached, plus
         ``num_pos`` (P, before the process average).
         """
-        lc = self.loss_cfg
+        lw = self.weights
         cls_logits = preds["cls_logits"].float()
         deltas = preds["box_deltas"].float()
         dir_logits = preds["dir_logits"].float()
@@ -388,35 +413,35 @@ class AnchorHead(nn.Module):
         zero = cls_logits.sum() * 0.0
         terms = {}
 
-        if lc.cls:
+        if lw["cls"]:
             one_hot = F.one_hot(labels.clamp(min=0), self.num_classes + 1)[..., 1:]
             w = (labels >= 0).float() / (P + NORMALIZER_CLAMP)
-            fl = sigmoid_focal_loss(cls_logits, one_hot.float(), lc.focal_alpha, lc.focal_gamma)
-            terms["cls"] = lc.cls * (fl * w[..., None]).sum() / B
+            fl = sigmoid_focal_loss(cls_logits, one_hot.float(), self.focal_alpha, self.focal_gamma)
+            terms["cls"] = lw["cls"] * (fl * w[..., None]).sum() / B
         else:
             terms["cls"] = zero
 
         anchors = self.anchors.unsqueeze(0).expand(B, -1, -1)[pos]
         d, tg = deltas[pos], t["reg_targets"][pos]
-        if lc.loc:
+        if lw["loc"]:
             ds, ts = sin_difference(d, tg)
-            cw = ds.new_tensor(lc.code_weights)
-            sl1 = smooth_l1((ds - ts) * cw, lc.smooth_l1_beta)
-            terms["loc"] = lc.loc * sl1.sum() / reg_norm / B
+            cw = ds.new_tensor(self.code_weights)
+            sl1 = smooth_l1((ds - ts) * cw, self.smooth_l1_beta)
+            terms["loc"] = lw["loc"] * sl1.sum() / reg_norm / B
         else:
             terms["loc"] = zero
-        if lc.dir:
+        if lw["dir"]:
             bins = direction_targets(tg[:, 6] + anchors[:, 6], self.cfg.dir_offset,
                                      self.cfg.num_dir_bins)
             ce = F.cross_entropy(dir_logits[pos], bins, reduction="sum")
-            terms["dir"] = lc.dir * ce / reg_norm / B
+            terms["dir"] = lw["dir"] * ce / reg_norm / B
         else:
             terms["dir"] = zero
-        if lc.iou and d.shape[0] > 0:
+        if lw["iou"] and d.shape[0] > 0:
             from mononerd.ops import iou_3d
 
             iou = iou_3d(ResidualCoder.decode(d, anchors), t["gt_boxes"][pos], aligned=True)
-            terms["iou"] = lc.iou * (1.0 - iou).sum() / reg_norm / B
+            terms["iou"] = lw["iou"] * (1.0 - iou).sum() / reg_norm / B
         else:
             terms["iou"] = zero + deltas.sum() * 0.0
         total = terms["cls"] + terms["loc"] + terms["dir"] + terms["iou"]

@@ -63,10 +63,10 @@ class MonoNeRD(nn.Module):
         super().__init__()
         self.cfg = cfg
         m = cfg.model
-        self.representation = Representation(m)
+        self.representation = Representation(m, return_context=m.loss.aux_2d > 0)
         nz, ny, nx = self.representation.grid.shape
         self.bev = BEVBackbone(m.channels * (nz // m.voxel.pool_z), m.bev.channels, m.bev.gn)
-        self.head = AnchorHead(m.head, m.loss, m.voxel, m.bev.channels, (ny, nx))
+        self.head = AnchorHead.from_config(m, m.bev.channels, (ny, nx))
         self.class_names = tuple(cfg.data.classes)
         self._teacher = [teacher.eval().requires_grad_(False)] if teacher is not None else []
         if m.loss.imitation:

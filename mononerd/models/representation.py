@@ -18,13 +18,13 @@ With ``fields.enabled = False`` (Table 3 (a)) F_P is sampled into the voxels dir
 from __future__ import annotations
 
 import math
-from typing import Any, Optional
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from mononerd.config import ModelConfig
-from mononerd.models.backbone import ImageBackbone, load_torchvision_resnet
+from mononerd.models.backbone import ImageBackbone
 from mononerd.models.fields import LaplaceBeta, RGBField, SDFField
 from mononerd.models.frustum import PlaneLayout, PositionAwareFrustum, pixel_extent, plane_layout
 from mononerd.models.losses import depth_loss, image_mask, rgb_loss, sdf_loss
@@ -66,12 +66,14 @@ class Representation(nn.Module):
     [B, H, W] (None without fields); ``losses`` {name: weighted term} in training;
     ``bev_density`` [B, Y, X] (the voxel density summed over height) in eval;
     ``context`` [B, 512, H / 4, W / 4] (the neck's context map, input of the 2D auxiliary
-    head) when ``loss.aux_2d > 0``.
+    head) with ``return_context``. ``model.backbone.pretrained`` is not read here (the
+    engine loads it: :func:`mononerd.engine.model.load_pretrained_backbone`).
     """
 
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig, *, return_context: bool = False):
         super().__init__()
         self.cfg = cfg
+        self.return_context = return_context
         b, C = cfg.backbone, cfg.channels
         self.backbone = ImageBackbone(b.stem, b.widths, b.blocks, b.strides, b.dilations,
                                       b.spp_channels, b.spp_pools, b.upconv, C, b.gn_groups,
@@ -85,9 +87,6 @@ class Representation(nn.Module):
                                     cfg.channels_last)
         init_weights(self, C)
         self.beta = LaplaceBeta(f.beta_init, f.beta_min) if f.enabled else None
-        self.pretrained_report: Optional[dict] = None
-        if b.pretrained:
-            self.pretrained_report = load_torchvision_resnet(self.backbone.resnet, b.pretrained)
 
     @property
     def stride(self) -> int:
@@ -105,7 +104,7 @@ class Representation(nn.Module):
         P2 = camera.P2
         B = image.shape[0]
         out: dict[str, Any] = {"rgb": None, "depth": None, "losses": {}}
-        if cfg.loss.aux_2d:
+        if self.return_context:
             feat, out["context"] = self.backbone(image, return_context=True)
         else:
             feat = self.backbone(image)                                 # [B, C, h, w]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from mononerd.config import AnchorConfig, HeadConfig, LossConfig, VoxelConfig
+from mononerd.config import AnchorConfig, HeadConfig, LossConfig, ModelConfig, VoxelConfig
 from mononerd.geometry import (
     iou_3d_lidar,
 )
@@ -41,8 +41,9 @@ def _count(m):
 def _head(anchors=(CAR, PED, CYC), grid=(9, 11), x=(0.0, 20.0), y=(-8.0, 8.0), channels=64,
           **head_kw):
     vox = VoxelConfig(x=x, y=y, z=(-3.0, 1.0))
-    return AnchorHead(HeadConfig(anchors=list(anchors), **head_kw), LossConfig(), vox, channels,
-                      grid)
+    model = ModelConfig(voxel=vox, head=HeadConfig(anchors=list(anchors), **head_kw),
+                        loss=LossConfig())
+    return AnchorHead.from_config(model, channels, grid)
 
 
 def _zero_preds(head, B=1):
@@ -55,7 +56,7 @@ def _zero_preds(head, B=1):
 
 
 def test_parameter_count_kitti():
-    head = AnchorHead(HeadConfig(), LossConfig(), VoxelConfig(), 64, (304, 288))
+    head = AnchorHead.from_config(ModelConfig(), 64, (304, 288))
     assert _count(head) == 183_368
     names = dict(head.named_parameters())
     assert {"conv_cls.weight", "conv_box.bias", "conv_dir_cls.weight",
@@ -311,7 +312,7 @@ def test_loss_drops_gt_outside_range_and_weight_zero():
     edge = torch.tensor([[[17.5, 0.0, -1.0, 3.9, 1.6, 1.56, 0.0]]])  # one end inside
     _, terms = head.loss(preds, edge, torch.tensor([[1]]))
     assert terms["num_pos"] >= 1
-    head.loss_cfg = LossConfig(iou=0.0, dir=0.0)
+    head.weights.update(iou=0.0, dir=0.0)
     total, terms = head.loss(preds, edge, torch.tensor([[1]]))
     assert terms["iou"] == 0 and terms["dir"] == 0
     torch.testing.assert_close(total, terms["cls"] + terms["loc"])

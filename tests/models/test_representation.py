@@ -160,11 +160,18 @@ def test_pretrained_resnet_loading(tmp_path):
     assert not any(k.startswith(("layer3", "layer4")) for k in report["loaded"])
     assert any(k.startswith("layer3") for k in report["skipped"])
     torch.testing.assert_close(ours.layer1[0].conv1.weight, tv.layer1[0].conv1.weight)
-    # through the config
+    # through the config: the engine's build_model loads it, the model itself does not
+    from mononerd.engine.model import build_model, load_pretrained_backbone
+
     cfg = load_config("kitti", **{"model.backbone.pretrained": str(path)})
     rep = Representation(cfg.model)
-    assert rep.pretrained_report["loaded"] == report["loaded"]
-    torch.testing.assert_close(rep.backbone.resnet.bn1.running_var, tv.bn1.running_var)
+    assert not torch.equal(rep.backbone.resnet.conv1.weight, tv.conv1.weight)
+    model = build_model(cfg)
+    torch.testing.assert_close(model.representation.backbone.resnet.conv1.weight,
+                               tv.conv1.weight)
+    assert load_pretrained_backbone(model, cfg)["loaded"] == report["loaded"]
+    with pytest.raises(ValueError, match="has no representation.backbone.resnet"):
+        load_pretrained_backbone(torch.nn.Linear(1, 1), cfg)
     # not a state dict
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="junk.pth is not a torch state-dict file"):
