@@ -48,9 +48,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mononerd.config import Aux2DConfig
-from mononerd.models.detection_losses import sigmoid_focal_loss, world_mean
+from mononerd.models.detection_losses import sigmoid_focal_loss
 from mononerd.models.head import iou_aligned_bev
-from mononerd.models.representation import init_weights
+from mononerd.models.layers import conv_norm, init_weights, world_mean
 
 __all__ = ["SemanticBranch", "FPN", "ATSSHead", "Aux2DHead", "DeltaXYWHCoder",
            "level_anchors", "atss_assign", "centerness_target", "giou_aligned",
@@ -62,8 +62,7 @@ _MAX_RATIO = abs(math.log(16.0 / 1000.0))
 
 def _conv_gn(cin: int, cout: int) -> list[nn.Module]:
     """3x3 conv (no bias) + GroupNorm (32 groups, fewer for narrow test widths) + ReLU."""
-    return [nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.GroupNorm(min(32, cout), cout),
-            nn.ReLU()]
+    return [*conv_norm(cin, cout, gn=True, groups=min(32, cout)), nn.ReLU()]
 
 
 class SemanticBranch(nn.Sequential):

@@ -32,15 +32,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mononerd.models.layers import conv_norm
 from mononerd.models.recompute import recomputed
 
 __all__ = ["BasicBlock", "ResNet", "Neck", "ImageBackbone", "load_torchvision_resnet"]
-
-
-def _conv_bn(cin: int, cout: int, k: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
-    pad = dilation * (k // 2)
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False),
-                         nn.BatchNorm2d(cout))
 
 
 class BasicBlock(nn.Module):
@@ -52,7 +47,7 @@ class BasicBlock(nn.Module):
         self.bn1 = nn.BatchNorm2d(cout)
         self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(cout)
-        self.downsample = (_conv_bn(cin, cout, 1, stride) if stride != 1 or cin != cout
+        self.downsample = (conv_norm(cin, cout, 1, stride) if stride != 1 or cin != cout
                            else None)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -119,8 +114,8 @@ class Neck(nn.Module):
         concat = spp_channels * len(spp_pools) + sum(quarter)
         self.context_channels = concat
         u0, u1 = upconv
-        self.up_conv = nn.ModuleList([_conv_bn(concat, u0, 3), _conv_bn(u0, u1, 3)])
-        self.up_redir = nn.ModuleList([_conv_bn(half, u0, 3), _conv_bn(img, u1, 3)])
+        self.up_conv = nn.ModuleList([conv_norm(concat, u0, 3), conv_norm(u0, u1, 3)])
+        self.up_redir = nn.ModuleList([conv_norm(half, u0, 3), conv_norm(img, u1, 3)])
         self.last_conv = nn.Conv2d(u1, out_channels, 3, 1, 1, bias=False)
         self.last_norm = nn.GroupNorm(min(gn_groups, out_channels), out_channels)
         self.last_proj = nn.Conv2d(out_channels, out_channels, 1, bias=False)

@@ -41,26 +41,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mononerd.models.layers import conv_norm, deconv_norm
+
 __all__ = ["BEVBackbone", "height_compression"]
-
-
-def _norm(channels: int, gn: bool) -> nn.Module:
-    return nn.GroupNorm(32, channels) if gn else nn.BatchNorm2d(channels)
-
-
-def _convbn(cin: int, cout: int, stride: int, gn: bool) -> nn.Sequential:
-    """3x3 conv (no bias) + norm: the authors' ``convbn(cin, cout, 3, stride, 1, 1)``."""
-    return nn.Sequential(
-        nn.Conv2d(cin, cout, kernel_size=3, stride=stride, padding=1, bias=False), _norm(cout, gn)
-    )
-
-
-def _deconvbn(cin: int, cout: int, gn: bool) -> nn.Sequential:
-    return nn.Sequential(
-        nn.ConvTranspose2d(cin, cout, kernel_size=3, stride=2, padding=1, output_padding=1,
-                           bias=False),
-        _norm(cout, gn),
-    )
 
 
 def height_compression(volume: Tensor) -> Tensor:
@@ -78,12 +61,12 @@ class Hourglass2d(nn.Module):
     def __init__(self, channels: int, gn: bool = True):
         super().__init__()
         c2 = 2 * channels
-        self.conv1 = nn.Sequential(_convbn(channels, c2, 2, gn), nn.ReLU(inplace=True))
-        self.conv2 = _convbn(c2, c2, 1, gn)
-        self.conv3 = nn.Sequential(_convbn(c2, c2, 2, gn), nn.ReLU(inplace=True))
-        self.conv4 = nn.Sequential(_convbn(c2, c2, 1, gn), nn.ReLU(inplace=True))
-        self.conv5 = _deconvbn(c2, c2, gn)
-        self.conv6 = _deconvbn(c2, channels, gn)
+        self.conv1 = nn.Sequential(conv_norm(channels, c2, stride=2, gn=gn), nn.ReLU(inplace=True))
+        self.conv2 = conv_norm(c2, c2, gn=gn)
+        self.conv3 = nn.Sequential(conv_norm(c2, c2, stride=2, gn=gn), nn.ReLU(inplace=True))
+        self.conv4 = nn.Sequential(conv_norm(c2, c2, gn=gn), nn.ReLU(inplace=True))
+        self.conv5 = deconv_norm(c2, c2, gn)
+        self.conv6 = deconv_norm(c2, channels, gn)
 
     @staticmethod
     def _up(block: nn.Sequential, x: Tensor, size: torch.Size) -> Tensor:
@@ -112,7 +95,7 @@ class BEVBackbone(nn.Module):
         super().__init__()
         self.in_channels = in_channels
         self.channels = channels
-        self.rpn3d_conv2 = nn.Sequential(_convbn(in_channels, channels, 1, gn),
+        self.rpn3d_conv2 = nn.Sequential(conv_norm(in_channels, channels, gn=gn),
                                          nn.ReLU(inplace=True))
         self.rpn3d_conv3 = Hourglass2d(channels, gn)
 

@@ -13,7 +13,8 @@ them. The representation's losses (RGB, depth, SDF) are in :mod:`mononerd.models
   ``sin(p) cos(t)`` / ``cos(p) sin(t)``, so that their difference is ``sin(p - t)``.
 - :func:`direction_targets`: the direction bin of a heading,
   ``floor(limit_period(heading - offset, 0, 2 pi) / (2 pi / bins))``.
-- :func:`world_mean`: a normaliser averaged over the processes (DDP).
+
+The normalisers' reduction over the processes is :func:`mononerd.models.layers.world_mean`.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.distributed as dist
 import torch.nn.functional as F
 from torch import Tensor
 
@@ -31,18 +31,7 @@ __all__ = [
     "sigmoid_focal_loss",
     "sin_difference",
     "smooth_l1",
-    "world_mean",
 ]
-
-
-def world_mean(x: Tensor) -> Tensor:
-    """``x`` averaged over the processes when torch.distributed is initialised with
-    more than one (every process must call it together), detached."""
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        x = x.detach().clone()
-        dist.all_reduce(x)
-        x = x / dist.get_world_size()
-    return x.detach()
 
 
 def limit_period(val: Tensor, offset: float = 0.5, period: float = math.pi) -> Tensor:

@@ -45,8 +45,8 @@ from mononerd.models.detection_losses import (
     sigmoid_focal_loss,
     sin_difference,
     smooth_l1,
-    world_mean,
 )
+from mononerd.models.layers import NORMALIZER_CLAMP, conv_norm, world_mean
 
 __all__ = [
     "AnchorHead",
@@ -58,9 +58,6 @@ __all__ = [
     "iou_aligned_bev",
 ]
 
-# CLAMP_VALUE of the authors' head: classification weights / (num_pos + 10),
-# regression and direction weights / max(num_pos, 10).
-NORMALIZER_CLAMP = 10.0
 
 
 # --------------------------------------------------------------------------- anchors
@@ -245,11 +242,6 @@ def assign_targets(anchors: Tensor, gt_boxes: Tensor, gt_classes: Tensor,
 # --------------------------------------------------------------------------- the head
 
 
-def _convgn(cin: int, cout: int, gn: bool) -> nn.Sequential:
-    norm = nn.GroupNorm(32, cout) if gn else nn.BatchNorm2d(cout)
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), norm)
-
-
 class AnchorHead(nn.Module):
     """LIGA-Stereo ``DetHead``: towers, output convs, losses, post-processing.
 
@@ -305,10 +297,12 @@ class AnchorHead(nn.Module):
 
         if head.num_convs > 0:
             self.rpn3d_cls_convs = nn.Sequential(*[
-                nn.Sequential(_convgn(in_channels, in_channels, head.gn), nn.ReLU(inplace=True))
+                nn.Sequential(conv_norm(in_channels, in_channels, gn=head.gn),
+                              nn.ReLU(inplace=True))
                 for _ in range(head.num_convs)])
             self.rpn3d_bbox_convs = nn.Sequential(*[
-                nn.Sequential(_convgn(in_channels, in_channels, head.gn), nn.ReLU(inplace=True))
+                nn.Sequential(conv_norm(in_channels, in_channels, gn=head.gn),
+                              nn.ReLU(inplace=True))
                 for _ in range(head.num_convs)])
         else:
             self.rpn3d_cls_convs = self.rpn3d_bbox_convs = nn.Identity()

@@ -24,26 +24,11 @@ the volume one (32 channels, conv3d) 1,056: 5,216 together.
 from __future__ import annotations
 
 import torch
-import torch.distributed as dist
 from torch import Tensor, nn
 
+from mononerd.models.layers import NORMALIZER_CLAMP, world_size, world_sum
+
 __all__ = ["FeatureImitation", "inbox_mask"]
-
-_NORMALIZER_CLAMP = 10.0
-
-
-def _world_sum(x: Tensor) -> Tensor:
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        x = x.clone()
-        dist.all_reduce(x)
-    return x
-
-
-def _world_size() -> int:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_world_size()
-    return 1
-
 
 def inbox_mask(centres_xy: Tensor, gt_boxes_lidar: Tensor, gt_valid: Tensor) -> Tensor:
     """``[B, Y, X]`` bool: cell centre ``centres_xy [Y, X, 2]`` strictly inside the BEV
@@ -90,7 +75,7 @@ class FeatureImitation(nn.Module):
             mask = mask[:, None].expand(target.shape[:-1])
         pos = mask & (target != 0).any(-1)
         count = pos.sum().to(pred.dtype)
-        normalizer = (_world_sum(count.detach()) / (B * _world_size())).clamp(min=_NORMALIZER_CLAMP)
+        normalizer = (world_sum(count.detach()) / (B * world_size())).clamp(min=NORMALIZER_CLAMP)
         t = target[pos]
         loss = (0.5 * (pred[pos] - t / self.scale) ** 2).mean(-1).sum() / normalizer / B
         if self.training:
@@ -99,8 +84,8 @@ class FeatureImitation(nn.Module):
 
     @torch.no_grad()
     def _update(self, t: Tensor) -> None:
-        n = _world_sum(torch.tensor(float(t.shape[0]), device=t.device))
+        n = world_sum(torch.tensor(float(t.shape[0]), device=t.device))
         if n <= 10:
             return
-        s = _world_sum(t.abs().sum(0, keepdim=True).to(self.scale.dtype))
+        s = world_sum(t.abs().sum(0, keepdim=True).to(self.scale.dtype))
         self.scale.mul_(self.momentum).add_(s / n, alpha=1.0 - self.momentum)

@@ -17,7 +17,6 @@ With ``fields.enabled = False`` (Table 3 (a)) F_P is sampled into the voxels dir
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
@@ -27,32 +26,18 @@ from mononerd.config import ModelConfig
 from mononerd.models.backbone import ImageBackbone
 from mononerd.models.fields import LaplaceBeta, RGBField, SDFField
 from mononerd.models.frustum import PlaneLayout, PositionAwareFrustum, pixel_extent, plane_layout
+from mononerd.models.layers import init_weights
 from mononerd.models.losses import depth_loss, image_mask, rgb_loss, sdf_loss
 from mononerd.models.rendering import render_other_view, render_own_view
 from mononerd.models.voxels import VoxelFeatures
 from mononerd.ops import VoxelGrid, frustum_to_voxel, sdf_to_density
 
-__all__ = ["Representation", "init_weights", "voxel_grid"]
+__all__ = ["Representation", "voxel_grid"]
 
 
 def voxel_grid(cfg: ModelConfig) -> VoxelGrid:
     v = cfg.voxel
     return VoxelGrid(x=v.x, y=v.y, z=v.z, voxel_size=v.voxel_size)
-
-
-def init_weights(module: nn.Module, channels: int) -> None:
-    """The authors' initialisation: conv weights N(0, 2 / (k^d out_channels)), norm
-    weight 1 / bias 0, linear weights N(0, 2 / C) with zero bias."""
-    for m in module.modules():
-        if isinstance(m, (nn.Conv2d, nn.Conv3d)):
-            n = math.prod(m.kernel_size) * m.out_channels
-            nn.init.normal_(m.weight, 0.0, math.sqrt(2.0 / n))
-        elif isinstance(m, (nn.BatchNorm2d, nn.BatchNorm3d, nn.GroupNorm)):
-            nn.init.ones_(m.weight)
-            nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, 0.0, math.sqrt(2.0) / math.sqrt(channels))
-            nn.init.zeros_(m.bias)
 
 
 class Representation(nn.Module):
