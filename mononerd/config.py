@@ -53,15 +53,17 @@ __all__ = [
 @dataclass
 class SyntheticDataConfig:
     """The embedded synthetic dataset (``mononerd.data.synthetic``), generated into
-    ``data.root`` when absent: ``frames`` frames of ``size`` (H, W), the last
-    ``val_fraction`` of them in ``val.txt``."""
+    ``data.root`` when absent: ``frames`` frames drawn with ``seed``. The other keys are
+    options of :class:`mononerd.data.synthetic.SyntheticConfig` of the same name (image
+    ``size`` (H, W), ``objects`` per frame, ``pedestrians``, the ``val_fraction`` of the
+    frames in ``val.txt``); unset (None) they keep the generator's default."""
 
     frames: int = 200
     seed: int = 0
-    size: tuple[int, int] = (375, 1242)
-    objects: tuple[int, int] = (4, 12)
-    pedestrians: bool = True
-    val_fraction: float = 0.5
+    size: Optional[tuple[int, int]] = None
+    objects: Optional[tuple[int, int]] = None
+    pedestrians: Optional[bool] = None
+    val_fraction: Optional[float] = None
 
 
 @dataclass

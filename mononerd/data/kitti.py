@@ -1,6 +1,7 @@
 """KITTI-format dataset reader, the paper's preprocessing and a batching collate.
 
-Layout read (KITTI object benchmark; Waymo converted to KITTI looks the same)::
+Layout read (KITTI object benchmark; Waymo converted to KITTI looks the same;
+:func:`split_file`, :func:`split_dir`, :func:`frame_file` spell it for everyone)::
 
     ROOT/ImageSets/{train,val,trainval,test}.txt
     ROOT/training/{image_2,image_3,calib,label_2,velodyne}/ID.{png,png,txt,txt,bin}
@@ -50,6 +51,7 @@ from mononerd.geometry import (
 __all__ = [
     "DEFAULT_CLASSES",
     "DEFAULT_CLASS_MAP",
+    "FRAME_FILES",
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "KittiDataset",
@@ -60,6 +62,11 @@ __all__ = [
     "preprocess_image",
     "read_image",
     "sparse_depth_map",
+    "frame_dir",
+    "frame_file",
+    "image_sets_dir",
+    "split_dir",
+    "split_file",
 ]
 
 DEFAULT_CLASSES = KITTI_CLASSES
@@ -73,6 +80,44 @@ DEFAULT_CLASS_MAP: Mapping[str, str] = {
 }
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# ---------------------------------------------------------------------------
+# the folder layout (the one place that spells it)
+# ---------------------------------------------------------------------------
+# file kind -> (folder, suffix) inside training/ or testing/
+FRAME_FILES: Mapping[str, tuple[str, str]] = {
+    "image_2": ("image_2", ".png"),
+    "image_3": ("image_3", ".png"),
+    "calib": ("calib", ".txt"),
+    "label_2": ("label_2", ".txt"),
+    "velodyne": ("velodyne", ".bin"),
+}
+
+
+def image_sets_dir(root: str | os.PathLike) -> Path:
+    """``ROOT/ImageSets``: the split files."""
+    return Path(root) / "ImageSets"
+
+
+def split_file(root: str | os.PathLike, split: str) -> Path:
+    """``ROOT/ImageSets/<split>.txt``."""
+    return image_sets_dir(root) / f"{split}.txt"
+
+
+def split_dir(root: str | os.PathLike, split: str) -> Path:
+    """The folder of a split's frames: ``ROOT/testing`` for ``"test"``, else
+    ``ROOT/training``."""
+    return Path(root) / ("testing" if split == "test" else "training")
+
+
+def frame_dir(root: str | os.PathLike, split: str, kind: str) -> Path:
+    """The folder of one file kind of :data:`FRAME_FILES` (``image_2``, ``label_2``, ...)."""
+    return split_dir(root, split) / FRAME_FILES[kind][0]
+
+
+def frame_file(root: str | os.PathLike, split: str, kind: str, fid: str) -> Path:
+    """A frame's file of one kind: ``ROOT/training/image_2/<fid>.png``, ..."""
+    return frame_dir(root, split, kind) / f"{fid}{FRAME_FILES[kind][1]}"
 
 
 @dataclass(frozen=True)
@@ -230,12 +275,12 @@ class KittiDataset(Dataset):
         self.preprocess = preprocess
         self.load_right = load_right
         self.load_points = load_points
-        self.base = self.root / ("testing" if split == "test" else "training")
+        self.base = split_dir(self.root, split)
         if load_labels is None:
-            load_labels = (self.base / "label_2").is_dir()
+            load_labels = frame_dir(self.root, split, "label_2").is_dir()
         self.load_labels = load_labels
         if ids is None:
-            self.split_file = self.root / "ImageSets" / f"{split}.txt"
+            self.split_file = split_file(self.root, split)
             frames = [_Frame(f, n) for f, n in read_split_file(self.split_file)]
         else:
             self.split_file = Path("<ids>")
@@ -245,15 +290,9 @@ class KittiDataset(Dataset):
 
     # -- files -------------------------------------------------------------
     def _paths(self, fid: str) -> dict[str, Path]:
-        b = self.base
-        paths = {"image_2": b / "image_2" / f"{fid}.png", "calib": b / "calib" / f"{fid}.txt"}
-        if self.load_right:
-            paths["image_3"] = b / "image_3" / f"{fid}.png"
-        if self.load_points:
-            paths["velodyne"] = b / "velodyne" / f"{fid}.bin"
-        if self.load_labels:
-            paths["label_2"] = b / "label_2" / f"{fid}.txt"
-        return paths
+        kinds = ["image_2", "calib"] + ["image_3"] * self.load_right
+        kinds += ["velodyne"] * self.load_points + ["label_2"] * self.load_labels
+        return {k: frame_file(self.root, self.split, k, fid) for k in kinds}
 
     def _check_files(self) -> None:
         listings: dict[str, set[str]] = {}

@@ -33,8 +33,8 @@ _EXPORTS = {
     "save_checkpoint": "mononerd.engine.checkpoint",
     "load_checkpoint": "mononerd.engine.checkpoint",
     "CheckpointError": "mononerd.engine.checkpoint",
-    "DataError": "mononerd.engine.data",
-    "prepare_data": "mononerd.engine.data",
+    "DataError": "mononerd.engine.datasets",
+    "prepare_data": "mononerd.engine.datasets",
     "build_model": "mononerd.engine.model",
 }
 

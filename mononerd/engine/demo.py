@@ -163,7 +163,7 @@ def run_demo(
 ) -> dict:
     """The whole demo (see the module docs); returns the content of ``metrics.json``
     plus ``"report"`` (the path of ``index.html``)."""
-    from mononerd.engine.data import build_dataset, prepare_data
+    from mononerd.engine.datasets import build_dataset, prepare_data
     from mononerd.engine.evaluate import default_device, evaluate_model, load_trained_model
     from mononerd.engine.infer import infer_frames
     from mononerd.engine.model import build_model

@@ -58,10 +58,10 @@ def evaluate_model(
     """
     from tqdm import tqdm
 
-    from mononerd.data.kitti import collate_kitti
+    from mononerd.data.kitti import collate_kitti, frame_dir
     from mononerd.data.kitti_format import parse_label_lines
     from mononerd.data.kitti_output import kitti_lines
-    from mononerd.engine.data import build_dataset, to_device
+    from mononerd.engine.datasets import build_dataset, to_device
     from mononerd.eval.kitti import evaluate, load_annos
 
     split = split or cfg.data.val_split
@@ -114,8 +114,8 @@ def evaluate_model(
             np.random.set_state(np_state)
             random.setstate(py_state)
     kitti = None
-    label_dir = Path(cfg.data.root) / "training" / "label_2"
-    if split != "test" and label_dir.is_dir() and ids:
+    label_dir = frame_dir(cfg.data.root, split, "label_2")
+    if label_dir.is_dir() and ids:
         gt_annos = load_annos(label_dir, ids)
         kitti = evaluate(gt_annos, dt_annos, classes=cfg.data.classes)
     result = {
@@ -169,7 +169,7 @@ def evaluate_checkpoint(
 ) -> dict:
     """:func:`evaluate_model` of the model in checkpoint ``ckpt`` (its stored config
     unless ``cfg``); the data is checked first (:func:`prepare_data`)."""
-    from mononerd.engine.data import prepare_data
+    from mononerd.engine.datasets import prepare_data
 
     model, cfg, state = load_trained_model(ckpt, cfg, device, model_factory)
     from mononerd.config import config_to_dict

@@ -26,7 +26,7 @@ def sample_from_files(image: str | Path, calib: str | Path, cfg: Config,
     """A :class:`KittiDataset`-like sample of one image file and its calib file."""
     from mononerd.data.kitti import build_sample, read_image
     from mononerd.data.kitti_format import read_calib
-    from mononerd.engine.data import preprocess_config
+    from mononerd.engine.datasets import preprocess_config
 
     return build_sample(
         frame_id or Path(image).stem,
@@ -40,7 +40,7 @@ def sample_from_files(image: str | Path, calib: str | Path, cfg: Config,
 
 def predict(model: torch.nn.Module, batch: dict, device="cpu") -> dict:
     """The model's eval-mode output on a collated batch (RNG states untouched)."""
-    from mononerd.engine.data import to_device
+    from mononerd.engine.datasets import to_device
 
     was = model.training
     with torch.random.fork_rng(devices=[]), torch.no_grad():
@@ -100,7 +100,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run_cli(args: argparse.Namespace) -> int:
     from mononerd.data.kitti_format import KittiFormatError
     from mononerd.engine.checkpoint import CheckpointError
-    from mononerd.engine.data import build_dataset
+    from mononerd.engine.datasets import build_dataset
     from mononerd.engine.evaluate import default_device, load_trained_model
 
     if (args.image is None) == (args.data is None):

@@ -3,7 +3,7 @@
 The loop: AdamW (``cfg.train.betas``, ``weight_decay``) with the paper's schedule
 (:mod:`mononerd.engine.schedule`, a function of the global step), optional
 gradient clipping (``cfg.train.grad_clip``), a seeded data order per epoch
-(:mod:`mononerd.engine.data`), a tqdm bar with the running loss.
+(:mod:`mononerd.engine.datasets`), a tqdm bar with the running loss.
 
 Files in ``RUN_DIR``:
 
@@ -128,7 +128,7 @@ def _grad_norm(params: list[torch.Tensor]) -> float:
 def _check_data(cfg: Config, splits: list[str], dist, progress: bool) -> None:
     """prepare_data on rank 0 (it may generate the synthetic set), then on the others;
     an error on rank 0 is raised on every rank."""
-    from mononerd.engine.data import DataError, prepare_data
+    from mononerd.engine.datasets import DataError, prepare_data
 
     msg = None
     if dist.is_main:
@@ -187,7 +187,7 @@ def train(
         save_checkpoint,
         set_rng_state,
     )
-    from mononerd.engine.data import (
+    from mononerd.engine.datasets import (
         build_dataset,
         epoch_batches,
         order_generator,

@@ -34,7 +34,7 @@ class MonoNeRD(nn.Module):
     ``dir``, ``iou``); ``loss`` is their sum. Needs the batch keys ``image``, ``camera``,
     ``gt_boxes_lidar``, ``gt_classes`` and those of :class:`Representation` (the
     engine's training dataset drops boxes with truncation >= ``data.max_truncation``,
-    :func:`mononerd.engine.data.build_dataset`).
+    :func:`mononerd.engine.datasets.build_dataset`).
 
     Eval mode: ``{"detections": [per frame {"boxes_lidar" [N, 7], "scores" [N],
     "labels" [N] (0-based into ``data.classes``)}], "depth" [B, H, W], "rgb" [B, 3, H, W]

@@ -40,7 +40,7 @@ def write_config(path: Path, root: Path, synthetic: bool = True, **train) -> Pat
 def synth_root(tmp_path_factory) -> Path:
     """The tiny synthetic dataset, generated once (through the engine's ensure_data)."""
     from mononerd.config import load_config
-    from mononerd.engine.data import ensure_data
+    from mononerd.engine.datasets import ensure_data
 
     base = tmp_path_factory.mktemp("synth")
     root = base / "data"

@@ -18,7 +18,7 @@ from mononerd.cli import main
 from mononerd.config import TrainConfig
 from mononerd.data.kitti_format import KittiFormatError
 from mononerd.engine.checkpoint import load_checkpoint, save_checkpoint
-from mononerd.engine.data import DataError, epoch_batches, order_generator
+from mononerd.engine.datasets import DataError, epoch_batches, order_generator
 from mononerd.engine.schedule import lr_at
 from mononerd.engine.trainer import train
 

@@ -1,4 +1,6 @@
-"""Datasets of a run: checks before training, the synthetic set, the seeded data order.
+"""The datasets of a run: checks before training, the synthetic set, the training
+dataset's views (truncated boxes dropped, a cache), the seeded data order, moving a
+batch to the device. The folder layout is :mod:`mononerd.data.kitti`'s.
 
 :func:`prepare_data` makes sure ``cfg.data.root`` holds what the run needs
 (generating the embedded synthetic dataset when ``cfg.data.synthetic`` is set and
@@ -36,21 +38,15 @@ class DataError(ValueError):
 
 
 def preprocess_config(cfg: Config):
+    """The :class:`mononerd.data.PreprocessConfig` of a run: every preprocessing option
+    ``cfg.data`` has (same name), and the depth map's range from ``model.frustum``."""
+    import dataclasses
+
     from mononerd.data.kitti import PreprocessConfig
 
-    d = cfg.data
-    return PreprocessConfig(
-        scale=d.scale,
-        crop_height=d.crop_height,
-        max_width=d.max_width,
-        pad_multiple=d.pad_multiple,
-        depth_range=(cfg.model.frustum.near, cfg.model.frustum.far),
-        fov_points=d.fov_points,
-    )
-
-
-def _split_file(root: Path, split: str) -> Path:
-    return root / "ImageSets" / f"{split}.txt"
+    names = {f.name for f in dataclasses.fields(PreprocessConfig)}
+    opts = {k: v for k, v in dataclasses.asdict(cfg.data).items() if k in names}
+    return PreprocessConfig(**opts, depth_range=(cfg.model.frustum.near, cfg.model.frustum.far))
 
 
 def ensure_data(cfg: Config, progress: bool = True) -> Path:
@@ -62,19 +58,16 @@ def ensure_data(cfg: Config, progress: bool = True) -> Path:
         return root
     if not (root / "SYNTHETIC").is_file() and _complete(root, cfg.data.train_split):
         return root  # a dataset that is not ours: used as it is
+    import dataclasses
+
     from mononerd.data.synthetic import ensure_synthetic
 
     marker = root / "SYNTHETIC"
     before = marker.read_text() if marker.is_file() else None
-    ensure_synthetic(
-        root,
-        frames=syn.frames,
-        seed=syn.seed,
-        size=tuple(syn.size),
-        objects=tuple(syn.objects),
-        pedestrians=syn.pedestrians,
-        val_fraction=syn.val_fraction,
-    )
+    # the options set in the config; the generator's defaults for the rest
+    opts = {k: tuple(v) if isinstance(v, list) else v
+            for k, v in dataclasses.asdict(syn).items() if v is not None}
+    ensure_synthetic(root, **opts)
     if progress and marker.read_text() != before:
         print(f"generated the synthetic dataset ({syn.frames} frames) in {root}", flush=True)
     return root
@@ -83,18 +76,19 @@ def ensure_data(cfg: Config, progress: bool = True) -> Path:
 def _complete(root: Path, split: str) -> bool:
     """The split file exists and every frame of it has its image (a generation killed
     half-way leaves the split files but not all the frames, and no marker)."""
+    from mononerd.data.kitti import frame_dir, frame_file, split_file
     from mononerd.data.kitti_format import KittiFormatError, read_split_file
 
-    f = _split_file(root, split)
+    f = split_file(root, split)
     if not f.is_file():
         return False
     try:
         ids = [fid for fid, _ in read_split_file(f)]
     except KittiFormatError:
         return True  # malformed: reported by the checks
-    images = root / "training" / "image_2"
+    images = frame_dir(root, split, "image_2")
     have = {p.name for p in images.iterdir()} if images.is_dir() else set()
-    return bool(ids) and all(f"{fid}.png" in have for fid in ids)
+    return bool(ids) and all(frame_file(root, split, "image_2", fid).name in have for fid in ids)
 
 
 def prepare_data(
@@ -106,6 +100,8 @@ def prepare_data(
     does not fit the config; the per-frame files are checked by :class:`KittiDataset`
     (:class:`KittiFormatError` naming the split file, line and missing file).
     """
+    from mononerd.data.kitti import image_sets_dir, split_dir, split_file
+
     root = Path(cfg.data.root)
     if generate:
         ensure_data(cfg, progress)
@@ -113,24 +109,26 @@ def prepare_data(
         raise DataError(
             f"data folder {root} not found (set data.root in the config or pass --data DIR)"
         )
-    sets = root / "ImageSets"
+    sets = image_sets_dir(root)
     have = sorted(p.stem for p in sets.glob("*.txt")) if sets.is_dir() else []
     for split in splits:
-        f = _split_file(root, split)
+        f = split_file(root, split)
         if not f.is_file():
             raise DataError(
                 f"{root}: split {split!r} not found: no {f} (splits there: "
                 f"{', '.join(have) if have else 'none; is this a KITTI-format folder?'})"
             )
-    base = root / ("testing" if "test" in splits else "training")
-    if not base.is_dir():
-        raise DataError(f"{root}: no {base.name}/ folder (is this a KITTI-format folder?)")
+    for split in splits:
+        base = split_dir(root, split)
+        if not base.is_dir():
+            raise DataError(f"{root}: no {base.name}/ folder for split {split!r} (is this a "
+                            "KITTI-format folder?)")
     _check_classes(cfg, root, splits)
     return root
 
 
 def _check_classes(cfg: Config, root: Path, splits: Sequence[str]) -> None:
-    from mononerd.data.kitti import DEFAULT_CLASS_MAP
+    from mononerd.data.kitti import DEFAULT_CLASS_MAP, frame_dir, frame_file, split_file
     from mononerd.data.kitti_format import read_split_file
     from mononerd.eval.kitti import MIN_OVERLAPS
 
@@ -140,14 +138,14 @@ def _check_classes(cfg: Config, root: Path, splits: Sequence[str]) -> None:
             f"{cfg.source or 'config'}: data.classes {unknown} unknown to the KITTI evaluator "
             f"(known: {', '.join(MIN_OVERLAPS)})"
         )
-    label_dir = root / "training" / "label_2"
     split = cfg.data.train_split if cfg.data.train_split in splits else splits[0]
-    if split == "test" or not label_dir.is_dir():
+    label_dir = frame_dir(root, split, "label_2")
+    if not label_dir.is_dir():
         return
     names: dict[str, int] = {}
-    for fid, _ in read_split_file(_split_file(root, split)):
+    for fid, _ in read_split_file(split_file(root, split)):
         try:
-            with open(label_dir / f"{fid}.txt", encoding="utf-8") as f:
+            with open(frame_file(root, split, "label_2", fid), encoding="utf-8") as f:
                 for line in f:
                     tok = line.split(maxsplit=1)
                     if tok:
@@ -172,12 +170,11 @@ def build_dataset(
 ):
     """The :class:`KittiDataset` of ``split`` with the config's preprocessing. For
     training, boxes with truncation >= ``cfg.data.max_truncation`` are dropped."""
-    from mononerd.data.kitti import KittiDataset
+    from mononerd.data.kitti import KittiDataset, frame_dir
 
     root = Path(cfg.data.root)
     if load_points is None:
-        base = root / ("testing" if split == "test" else "training")
-        load_points = (base / "velodyne").is_dir()
+        load_points = frame_dir(root, split, "velodyne").is_dir()
     ds = KittiDataset(
         root,
         split=split,
