@@ -5,9 +5,10 @@ from __future__ import annotations
 import torch
 from conftest import freeze_norm_stats, make_batch, select, tiny_config
 
+from mononerd.config import load_config
 from mononerd.data.kitti_format import parse_label_lines
 from mononerd.data.kitti_output import kitti_lines
-from mononerd.models import MonoNeRD
+from mononerd.models import MonoNeRD, count_parameters
 from mononerd.ops import iou_bev
 
 
@@ -166,3 +167,24 @@ def test_models_do_not_import_the_data_layer():
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             assert not any(n == "mononerd.data" or n.startswith("mononerd.data.")
                            for n in names), f"{path.name} imports {names}"
+
+
+def test_parameter_counts_match_the_authors(capsys):
+    """The authors' KITTI model, counted by instantiating their modules (reference notes)."""
+    counts = count_parameters(MonoNeRD(load_config("kitti")))
+    print(counts)
+    assert counts == {"backbone": 4_006_720, "neck": 378_400, "frustum": 2_240, "f1": 83_905,
+                      "f2": 2_592, "beta": 1, "voxel_conv": 27_680, "bev": 830_976,
+                      "head": 183_368, "total": 5_515_882}
+    cat = count_parameters(MonoNeRD(load_config("ablations/table4_cat")))
+    assert cat["frustum"] == (3 * 32 + 32) + (32 * 32 + 32) + (64 * 32 * 27 + 32)
+
+
+def test_info_params_command(capsys):
+    from mononerd.cli import main
+
+    assert main(["info", "--params", "kitti", "--json"]) == 0
+    import json
+
+    counts = json.loads(capsys.readouterr().out)
+    assert counts["total"] == 5_515_882 and counts["neck"] == 378_400
