@@ -30,11 +30,11 @@ from typing import Any, Optional
 
 from mononerd.config import Config, load_config
 
-__all__ = ["QUICK_MAX_STEPS", "QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
+__all__ = ["QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
 
 # The quick demo (``mononerd demo --quick``): config overrides (dotted keys) on top of
-# the config: 16 half-size frames, 2 epochs (12 steps); about 11 s end to end on 2 idle
-# CPU cores with the real model (a smoke test of the whole pipeline).
+# the config: 16 half-size frames, 2 epochs (12 steps): a smoke test of the whole
+# pipeline with the real model.
 # Keys under data.synthetic are dropped for configs without a synthetic dataset.
 QUICK_OVERRIDES: dict[str, Any] = {
     "data.synthetic.frames": 16,
@@ -45,7 +45,6 @@ QUICK_OVERRIDES: dict[str, Any] = {
     "train.eval_every": 0,
     "train.checkpoint_every": 0,
 }
-QUICK_MAX_STEPS: Optional[int] = None  # a global-step cap for the quick run (None: epochs)
 QUICK_PICTURES = 2  # val frames drawn in the quick report (the full one draws PICTURES)
 PICTURES = 4
 
@@ -175,8 +174,6 @@ def run_demo(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = demo_config(config, quick, data, epochs, seed, overrides)
-    if quick and max_steps is None:
-        max_steps = QUICK_MAX_STEPS
     device = device or default_device()
     workers = cfg.train.workers if workers is None else workers
     say = print if progress else (lambda *a, **k: None)

@@ -13,7 +13,10 @@ Two public ops share one kernel:
 Semantics (the ``"torch"`` reference below is exactly this). A camera point
 :math:`X` has pixel :math:`u = P_0 [X,1] / P_2 [X,1]`, :math:`v = P_1 [X,1] / P_2 [X,1]`
 and depth :math:`z = X_z`; with ``image_size = (H_img, W_img)`` and
-``depth_range = (z_first, z_last)`` its normalised coordinate is
+``depth_range = (z_first, z_last)`` its normalised coordinate is (``image_size`` is the
+align-corners pixel extent of the frustum's pixel axes, not the image's size: for a
+frustum of Hf x Wf pixels at every ``stride``-th image pixel it is
+``(stride (Hf - 1) + 1, stride (Wf - 1) + 1)``; the argument keeps its name)
 
 .. math::
 
@@ -574,7 +577,9 @@ def frustum_to_voxel(features: Tensor, proj: Tensor, image_size: tuple[float, fl
         proj: [B, 3, 4] projection from the rectified camera frame to image pixels
             (P2 after crop / scale).
         image_size: (H_img, W_img), the pixel extent spanned by the frustum's H and W
-            axes (align-corners: column j at u = j (W_img - 1) / (Wf - 1)); both > 1.
+            axes (align-corners: column j at u = j (W_img - 1) / (Wf - 1)), not the
+            image's size: ``stride (Wf - 1) + 1`` for a frustum column at every
+            ``stride``-th image column; both > 1.
         depth_range: (z_first, z_last), camera depth of plane 0 and plane D - 1
             (planes evenly spaced; z_first != z_last). For MonoNeRD's planes at the
             lower bin boundaries t_k this is (t_0, t_{D-1}), not (t_0, t_D).
