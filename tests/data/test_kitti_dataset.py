@@ -213,10 +213,15 @@ def test_collate_batches(tmp_path):
         torch.testing.assert_close(batch["points"][b, :p], samples[b]["points"])
     assert batch["frame_id"] == ["000000", "000001"]
     assert batch["gt_names"] == [s["gt_names"] for s in samples]
-    # through a DataLoader, B = 2
-    loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=collate_kitti)
-    (b0,) = list(loader)
-    assert b0["image"].shape[0] == 2
+    # through a DataLoader, B = 2, also from a worker process (the camera pickles)
+    for workers in (0, 1):
+        loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=collate_kitti,
+                                             num_workers=workers)
+        (b0,) = list(loader)
+        assert b0["image"].shape[0] == 2
+        for name in ("P2", "P3", "crop", "scale", "image_shape", "input_shape"):
+            torch.testing.assert_close(getattr(b0["camera"], name),
+                                       getattr(batch["camera"], name))
     with pytest.raises(ValueError):
         collate_kitti([])
 
