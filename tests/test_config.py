@@ -30,18 +30,17 @@ def test_shipped_configs_load():
 
 def test_config_errors(tmp_path):
     bad = tmp_path / "bad.yaml"
-    bad.write_text("base: kitti\nmodel:\n  frustum:\n    num_plane: 3\n")
-    with pytest.raises(ValueError, match=r"bad\.yaml.*unknown key 'model\.frustum\.num_plane'"):
-        load_config(bad)
-    bad.write_text("model:\n  frustum:\n    num_planes: many\n")
-    with pytest.raises(ValueError, match=r"model\.frustum\.num_planes must be an integer"):
-        load_config(bad)
-    bad.write_text("model:\n  ops_backend: gpu\n")
-    with pytest.raises(ValueError, match=r"ops_backend must be one of auto, torch, cpp, triton"):
-        load_config(bad)
-    bad.write_text("train:\n  betas: [0.9]\n")
-    with pytest.raises(ValueError, match=r"train\.betas must be a list of 2 items"):
-        load_config(bad)
+    for text, match in [
+        ("base: kitti\nmodel:\n  frustum:\n    num_plane: 3\n",
+         r"bad\.yaml.*unknown key 'model\.frustum\.num_plane'"),
+        ("model:\n  frustum:\n    num_planes: many\n",
+         r"model\.frustum\.num_planes must be an integer"),
+        ("model:\n  ops_backend: gpu\n", r"ops_backend must be one of auto, torch, cpp, triton"),
+        ("train:\n  betas: [0.9]\n", r"train\.betas must be a list of 2 items"),
+    ]:
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=match):
+            load_config(bad)
     with pytest.raises(FileNotFoundError, match="nonexistent"):
         load_config("nonexistent")
     # overrides and a relative base

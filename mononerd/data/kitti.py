@@ -84,14 +84,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # ---------------------------------------------------------------------------
 # the folder layout (the one place that spells it)
 # ---------------------------------------------------------------------------
-# file kind -> (folder, suffix) inside training/ or testing/
-FRAME_FILES: Mapping[str, tuple[str, str]] = {
-    "image_2": ("image_2", ".png"),
-    "image_3": ("image_3", ".png"),
-    "calib": ("calib", ".txt"),
-    "label_2": ("label_2", ".txt"),
-    "velodyne": ("velodyne", ".bin"),
-}
+# file kind (its folder inside training/ or testing/) -> the files' suffix
+FRAME_FILES: Mapping[str, str] = {"image_2": ".png", "image_3": ".png", "calib": ".txt",
+                                  "label_2": ".txt", "velodyne": ".bin"}
 
 
 def image_sets_dir(root: str | os.PathLike) -> Path:
@@ -112,12 +107,12 @@ def split_dir(root: str | os.PathLike, split: str) -> Path:
 
 def frame_dir(root: str | os.PathLike, split: str, kind: str) -> Path:
     """The folder of one file kind of :data:`FRAME_FILES` (``image_2``, ``label_2``, ...)."""
-    return split_dir(root, split) / FRAME_FILES[kind][0]
+    return split_dir(root, split) / kind
 
 
 def frame_file(root: str | os.PathLike, split: str, kind: str, fid: str) -> Path:
     """A frame's file of one kind: ``ROOT/training/image_2/<fid>.png``, ..."""
-    return frame_dir(root, split, kind) / f"{fid}{FRAME_FILES[kind][1]}"
+    return frame_dir(root, split, kind) / f"{fid}{FRAME_FILES[kind]}"
 
 
 @dataclass(frozen=True)
