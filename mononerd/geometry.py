@@ -212,7 +212,7 @@ def uncrop_projection(P: np.ndarray, top: float, left: float, scale: float = 1.0
     return np.linalg.solve(crop_matrix(top, left, scale), np.asarray(P, dtype=np.float64))
 
 
-@dataclass
+@dataclass(eq=False)
 class Camera:
     """The camera of a network input: what projects camera-rect points onto its pixels
     and unprojects its pixels, for one frame or a batch (leading dimension ``B``).
@@ -230,6 +230,8 @@ class Camera:
 
     Built once by the dataset (:meth:`from_preprocessing`), batched by
     :meth:`stack` (the collate), moved by :meth:`to`; it pickles (DataLoader workers).
+    Fields other than P2 may be None for a bare projection (tests, benchmarks); the
+    methods that need them say so. Cameras compare by identity.
     ``view`` selects P2 (``"left"``) or P3 (``"right"``).
     """
 

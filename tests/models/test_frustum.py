@@ -14,7 +14,7 @@ from mononerd.models.frustum import (
 )
 
 
-def test_frustum_extent_maps_pixels_and_planes():
+def test_pixel_extent_and_plane_layout():
     size = pixel_extent(80, 312, 4)
     assert size == (317.0, 1245.0)  # column j at u = 4 j: (W_img - 1) / (w - 1) = 4
     torch.manual_seed(0)
