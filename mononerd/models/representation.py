@@ -43,10 +43,10 @@ def voxel_grid(cfg: ModelConfig) -> VoxelGrid:
 class Representation(nn.Module):
     """The representation half of MonoNeRD, built from a :class:`ModelConfig`.
 
-    ``forward(batch)`` takes the keys ``image``, ``camera`` (a
-    :class:`mononerd.geometry.Camera`: P2, its ``input_shape`` for the losses and P3
-    for the other view; and for the losses in training ``image_raw``, ``depth``,
-    ``points_rect``, ``points_mask``; ``image_right_raw`` for the other view) and returns a
+    ``forward(batch)`` takes the keys ``image`` and ``camera`` (a
+    :class:`mononerd.geometry.Camera`: P2; its ``input_shape`` for the losses; P3 for the
+    other view), and for the losses in training ``image_raw``, ``depth``,
+    ``points_rect``, ``points_mask`` (``image_right_raw`` for the other view); it returns a
     dict: ``volume`` [B, C, Z / pool_z, Y, X]; ``rgb`` [B, 3, H, W] and ``depth``
     [B, H, W] (None without fields); ``losses`` {name: weighted term} in training;
     ``bev_density`` [B, Y, X] (the voxel density summed over height) in eval;
