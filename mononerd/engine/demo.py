@@ -29,7 +29,7 @@ from typing import Any, Optional
 
 from mononerd.cli import reports_errors
 from mononerd.config import Config, load_config
-from mononerd.engine.data import build_dataset, prepare_data
+from mononerd.engine.datasets import build_dataset, prepare_data
 from mononerd.engine.evaluate import evaluate_model
 from mononerd.engine.infer import infer_frames
 from mononerd.engine.model import build_model, load_trained_model, resolve_device
@@ -38,11 +38,11 @@ from mononerd.engine.trainer import train
 from mononerd.eval.kitti import format_results
 from mononerd.fileio import atomic_write, output_dir
 
-__all__ = ["QUICK_MAX_STEPS", "QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
+__all__ = ["QUICK_OVERRIDES", "configure_parser", "run_demo", "run_cli"]
 
 # The quick demo (``mononerd demo --quick``): config overrides (dotted keys) on top of
-# the config: 16 half-size frames, 2 epochs (12 steps); about 11 s end to end on 2 idle
-# CPU cores with the real model (a smoke test of the whole pipeline).
+# the config: 16 half-size frames, 2 epochs (12 steps): a smoke test of the whole
+# pipeline with the real model.
 # Keys under data.synthetic are dropped for configs without a synthetic dataset.
 QUICK_OVERRIDES: dict[str, Any] = {
     "data.synthetic.frames": 16,
@@ -53,7 +53,6 @@ QUICK_OVERRIDES: dict[str, Any] = {
     "train.eval_every": 0,
     "train.checkpoint_every": 0,
 }
-QUICK_MAX_STEPS: Optional[int] = None  # a global-step cap for the quick run (None: epochs)
 QUICK_PICTURES = 2  # val frames drawn in the quick report (the full one draws PICTURES)
 PICTURES = 4
 
@@ -174,8 +173,6 @@ def run_demo(
     t_start = time.perf_counter()
     out = output_dir(out)
     cfg = demo_config(config, quick, data, epochs, seed, overrides)
-    if quick and max_steps is None:
-        max_steps = QUICK_MAX_STEPS
     device = str(resolve_device(device))
     workers = cfg.train.workers if workers is None else workers
     say = print if progress else (lambda *a, **k: None)

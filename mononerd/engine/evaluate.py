@@ -1,8 +1,8 @@
 """Evaluation of a model on a split (``mononerd eval``).
 
 :func:`evaluate_model` runs the model in eval mode over a split, writes one
-KITTI-format detection file per frame (``OUT/data/<id>.txt``, the detections'
-``kitti_lines``), scores them with the official KITTI protocol
+KITTI-format detection file per frame (``OUT/data/<id>.txt``, the detections as
+:func:`mononerd.data.kitti_output.kitti_lines`), scores them with the official KITTI protocol
 (:func:`mononerd.eval.kitti.evaluate`) and measures ``depth_mae``: the mean
 |rendered depth - LiDAR depth| (metres) over all pixels of the split that have a
 LiDAR depth in the depth range (``model.frustum.near .. far``).
@@ -25,7 +25,7 @@ import random
 import sys
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import torch
@@ -33,9 +33,10 @@ from tqdm import tqdm
 
 from mononerd.cli import reports_errors
 from mononerd.config import Config, config_diff, config_to_dict, load_config
-from mononerd.data.kitti import collate_kitti
+from mononerd.data.kitti import collate_kitti, frame_dir
 from mononerd.data.kitti_format import parse_label_lines
-from mononerd.engine.data import build_dataset, prepare_data, to_device
+from mononerd.data.kitti_output import kitti_lines
+from mononerd.engine.datasets import build_dataset, prepare_data, to_device
 from mononerd.engine.model import (
     check_input_size,
     default_device,
@@ -89,7 +90,7 @@ def evaluate_model(
     t0 = time.perf_counter()
     depth = _DepthError(cfg.model.frustum.near, cfg.model.frustum.far)
     bar = tqdm(loader, desc=f"eval {split}", unit="batch", disable=not progress, leave=False)
-    ids, dt_annos = _predict(model, bar, device, det_dir, depth)
+    ids, dt_annos = _predict(model, bar, device, cfg.data.classes, det_dir, depth)
     result = {
         "kitti": _score(cfg, split, ids, dt_annos),
         "depth_mae": depth.mae,
@@ -130,9 +131,10 @@ class _DepthError:
         return self.abs_sum / self.count if self.count else None
 
 
-def _predict(model: torch.nn.Module, batches, device, det_dir: Optional[Path],
-             depth: _DepthError) -> tuple[list[str], list[dict]]:  # fmt: skip
-    """The model's detections of each frame (ids, annotations), written to
+def _predict(model: torch.nn.Module, batches, device, classes: Sequence[str],
+             det_dir: Optional[Path], depth: _DepthError) -> tuple[list[str], list[dict]]:
+    """The model's detections of each frame (ids, annotations; label ``k`` is
+    ``classes[k - 1]``), written to
     ``det_dir/<id>.txt``; the depth error accumulated. RNG states and the train/eval
     mode are restored."""
     ids: list[str] = []
@@ -148,7 +150,9 @@ def _predict(model: torch.nn.Module, batches, device, det_dir: Optional[Path],
                 check_input_size(minimum, batch)
                 out = model(to_device(batch, device))
                 for i, fid in enumerate(batch["frame_id"]):
-                    lines = [str(line) for line in out["detections"][i]["kitti_lines"]]
+                    det = out["detections"][i]
+                    lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"],
+                                        classes, batch["camera"][i])
                     ids.append(fid)
                     dt_annos.append(parse_label_lines(lines, f"<detections of {fid}>"))
                     if det_dir is not None:
@@ -166,8 +170,8 @@ def _predict(model: torch.nn.Module, batches, device, det_dir: Optional[Path],
 def _score(cfg: Config, split: str, ids: list[str], dt_annos: list[dict]) -> Optional[dict]:
     """The official KITTI APs of the detections against the split's labels (None for
     the test split or without labels)."""
-    label_dir = Path(cfg.data.root) / "training" / "label_2"
-    if split == "test" or not label_dir.is_dir() or not ids:
+    label_dir = frame_dir(cfg.data.root, split, "label_2")
+    if not label_dir.is_dir() or not ids:
         return None
     return evaluate(load_annos(label_dir, ids), dt_annos, classes=cfg.data.classes)
 

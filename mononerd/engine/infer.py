@@ -28,7 +28,7 @@ def sample_from_files(image: str | Path, calib: str | Path, cfg: Config,
     """A :class:`KittiDataset`-like sample of one image file and its calib file."""
     from mononerd.data.kitti import build_sample, read_image
     from mononerd.data.kitti_format import read_calib
-    from mononerd.engine.data import preprocess_config
+    from mononerd.engine.datasets import preprocess_config
 
     return build_sample(
         frame_id or Path(image).stem,
@@ -42,7 +42,7 @@ def sample_from_files(image: str | Path, calib: str | Path, cfg: Config,
 
 def predict(model: torch.nn.Module, batch: dict, device="cpu") -> dict:
     """The model's eval-mode output on a collated batch (RNG states untouched)."""
-    from mononerd.engine.data import to_device
+    from mononerd.engine.datasets import to_device
     from mononerd.engine.model import check_input_size, input_minimum
 
     check_input_size(input_minimum(model), batch)
@@ -66,6 +66,7 @@ def infer_frames(
     """Run ``model`` on each sample, write ``OUT/<id>.txt`` and the pictures;
     returns ``{frame_id: {"txt": path, "pictures": {kind: path}, "detections": n}}``."""
     from mononerd.data.kitti import collate_kitti
+    from mononerd.data.kitti_output import kitti_lines
     from mononerd.engine.pictures import save_frame_pictures
 
     out_dir = output_dir(out_dir, None)
@@ -74,7 +75,9 @@ def infer_frames(
         batch = collate_kitti([sample])
         out = predict(model, batch, device)
         fid = sample["frame_id"]
-        lines = [str(ln) for ln in out["detections"][0]["kitti_lines"]]
+        det = out["detections"][0]
+        lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"], cfg.data.classes,
+                            batch["camera"][0])
         txt = out_dir / f"{fid}.txt"
         atomic_write(txt, "".join(ln + "\n" for ln in lines), fsync=False)
         pics = save_frame_pictures(out_dir, fid, batch, out, cfg) if pictures else {}
@@ -99,7 +102,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 @reports_errors("infer")
 def run_cli(args: argparse.Namespace) -> int:
-    from mononerd.engine.data import build_dataset
+    from mononerd.engine.datasets import build_dataset
     from mononerd.engine.model import load_trained_model, resolve_device
 
     if (args.image is None) == (args.data is None):

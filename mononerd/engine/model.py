@@ -22,7 +22,8 @@ import torch
 from mononerd.config import Config, config_from_dict
 
 __all__ = ["ModelFactory", "build_model", "build_teacher", "default_device",
-           "load_trained_model", "resolve_device", "resolve_model_factory", "seed_everything"]
+           "load_pretrained_backbone", "load_trained_model", "resolve_device",
+           "resolve_model_factory", "seed_everything"]
 
 ModelFactory = Callable[[Config], torch.nn.Module]
 DEFAULT_MODEL = "mononerd.models:MonoNeRD"
@@ -51,14 +52,37 @@ def seed_everything(seed: int) -> None:
 
 def build_model(
     cfg: Config, factory: Union[str, ModelFactory, None] = None, seed: Optional[int] = None,
-    teacher: Optional[torch.nn.Module] = None,
+    teacher: Optional[torch.nn.Module] = None, pretrained: bool = True,
 ) -> torch.nn.Module:
     """``factory(cfg)`` (``factory(cfg, teacher=teacher)`` with a teacher) after seeding
     every RNG with ``seed`` (default ``cfg.train.seed``), so the initial weights are a
-    function of the seed."""
+    function of the seed; then the pretrained backbone (:func:`load_pretrained_backbone`)
+    unless ``pretrained`` is False (a model whose weights come from a checkpoint)."""
     seed_everything(cfg.train.seed if seed is None else seed)
     build = resolve_model_factory(factory)
-    return build(cfg) if teacher is None else build(cfg, teacher=teacher)
+    model = build(cfg) if teacher is None else build(cfg, teacher=teacher)
+    if pretrained:
+        load_pretrained_backbone(model, cfg)
+    return model
+
+
+def load_pretrained_backbone(model: torch.nn.Module, cfg: Config) -> Optional[dict]:
+    """Load ``cfg.model.backbone.pretrained`` (a torchvision ``resnet34`` state dict) into
+    ``model.representation.backbone.resnet`` where the shapes match
+    (:func:`mononerd.models.backbone.load_torchvision_resnet`; returns its report, None
+    when no file is set). A model without that ResNet raises ValueError."""
+    path = cfg.model.backbone.pretrained
+    if not path:
+        return None
+    resnet = getattr(getattr(getattr(model, "representation", None), "backbone", None),
+                     "resnet", None)
+    if resnet is None:
+        raise ValueError(f"model.backbone.pretrained = {path!r}: the model "
+                         f"{type(model).__name__} has no representation.backbone.resnet "
+                         "to load it into")
+    from mononerd.models.backbone import load_torchvision_resnet
+
+    return load_torchvision_resnet(resnet, path)
 
 
 def build_teacher(cfg: Config, factory: Union[str, ModelFactory], device=None) -> torch.nn.Module:
@@ -106,7 +130,7 @@ def load_trained_model(
     if cfg is None:
         require(state, ["config"], ckpt, "build its model (or pass the config)")
         cfg = config_from_dict(state["config"], str(ckpt))
-    model = build_model(cfg, model_factory)
+    model = build_model(cfg, model_factory, pretrained=False)  # the checkpoint has them
     load_weights(model, state["model"], Path(ckpt))
     return model.to(device), cfg, state
 

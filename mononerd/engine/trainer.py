@@ -3,7 +3,7 @@
 The loop: AdamW (``cfg.train.betas``, ``weight_decay``) with the paper's schedule
 (:mod:`mononerd.engine.schedule`, a function of the global step), optional
 gradient clipping (``cfg.train.grad_clip``), a seeded data order per epoch
-(:mod:`mononerd.engine.data`), a tqdm bar with the running loss.
+(:mod:`mononerd.engine.datasets`), a tqdm bar with the running loss.
 
 Files in ``RUN_DIR``:
 
@@ -80,7 +80,7 @@ from mononerd.engine.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from mononerd.engine.data import (
+from mononerd.engine.datasets import (
     DataError,
     build_dataset,
     epoch_batches,

@@ -48,9 +48,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mononerd.config import Aux2DConfig
-from mononerd.models.detection_losses import sigmoid_focal_loss, world_mean
+from mononerd.models.detection_losses import sigmoid_focal_loss
 from mononerd.models.head import iou_aligned_bev
-from mononerd.models.representation import init_weights
+from mononerd.models.layers import conv_norm, init_weights, world_mean
 
 __all__ = ["SemanticBranch", "FPN", "ATSSHead", "Aux2DHead", "DeltaXYWHCoder",
            "level_anchors", "atss_assign", "centerness_target", "giou_aligned",
@@ -62,8 +62,7 @@ _MAX_RATIO = abs(math.log(16.0 / 1000.0))
 
 def _conv_gn(cin: int, cout: int) -> list[nn.Module]:
     """3x3 conv (no bias) + GroupNorm (32 groups, fewer for narrow test widths) + ReLU."""
-    return [nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.GroupNorm(min(32, cout), cout),
-            nn.ReLU()]
+    return [*conv_norm(cin, cout, gn=True, groups=min(32, cout)), nn.ReLU()]
 
 
 class SemanticBranch(nn.Sequential):
@@ -323,7 +322,7 @@ class Aux2DHead(nn.Module):
         """The 2D loss of a batch: ``(total, terms)``.
 
         GT: ``gt_boxes_2d [B, N, 4]``, ``gt_classes [B, N]`` (1-based, 0 = padding) and,
-        for the 3D centres, ``gt_boxes_cam [B, N, 7]`` and ``P2 [B, 3, 4]``. With
+        for the 3D centres, ``gt_boxes_cam [B, N, 7]`` and ``camera`` (its P2). With
         ``n_b`` the positive anchors of frame b, ``P = mean_b max(n_b, 1)`` and
         ``Q = mean_b sum_{pos of b} c*`` (``c*`` the centerness target; ``Q = 1`` if
         below 1e-12), both averaged over the processes too (see ``sync_normalizer``),
@@ -354,7 +353,7 @@ class Aux2DHead(nn.Module):
                 lab = batch["gt_classes"][b][valid].to(anchors.device) - 1
                 centre = (gt[:, :2] + gt[:, 2:]) * 0.5
                 points = (project_centres(batch["gt_boxes_cam"][b][valid].to(anchors),
-                                          batch["P2"][b].to(anchors), centre)
+                                          batch["camera"].P2[b].to(anchors), centre)
                           if cfg.use_3d_center else centre)
                 t_lab, t_box = self._targets(anchors, counts, gt, points, lab)
                 labels_all.append(t_lab)

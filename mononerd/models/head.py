@@ -13,7 +13,6 @@ Pieces, in the order data flows through them:
 - :class:`ResidualCoder`: OpenPCDet ``ResidualCoder`` (code size 7, ``div_by_diagonal``).
 - :class:`AnchorHead`: the towers and output convs (``forward``), the losses (``loss``),
   the post-processing (``detect``).
-- :func:`kitti_lines`: detections -> KITTI label lines in the original image's camera.
 
 Where this differs from the authors' code:
 
@@ -24,31 +23,30 @@ Where this differs from the authors' code:
   authors' 4 GPU x 1 frame training (their normaliser is averaged over the GPUs) rather
   than their per-process batch handling (see :meth:`AnchorHead.loss`);
 - only ``xyz_for_angles = hwl_for_angles = True`` (the released configuration: every
-  anchor regresses its own 7 codes) is implemented;
-- :func:`kitti_lines` drops boxes that are entirely behind the camera or outside the
-  image, and bounds partly visible boxes by clipping the box at a near plane (the
-  authors sample a 7^3 grid on the box and keep the points in front of the camera).
+  anchor regresses its own 7 codes) is implemented.
+
+The detections become KITTI label lines outside the model
+(:func:`mononerd.data.kitti_output.kitti_lines`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Mapping, Optional, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mononerd.config import AnchorConfig, HeadConfig, LossConfig, VoxelConfig
+from mononerd.config import AnchorConfig, HeadConfig, ModelConfig
 from mononerd.models.detection_losses import (
     direction_targets,
     limit_period,
     sigmoid_focal_loss,
     sin_difference,
     smooth_l1,
-    world_mean,
 )
+from mononerd.models.layers import NORMALIZER_CLAMP, conv_norm, world_mean
 
 __all__ = [
     "AnchorHead",
@@ -58,14 +56,8 @@ __all__ = [
     "boxes_in_range",
     "generate_anchors",
     "iou_aligned_bev",
-    "kitti_lines",
 ]
 
-# CLAMP_VALUE of the authors' head: classification weights / (num_pos + 10),
-# regression and direction weights / max(num_pos, 10).
-NORMALIZER_CLAMP = 10.0
-# near plane (metres along the camera axis) at which boxes are cut for their 2D box
-NEAR_PLANE = 0.01
 
 
 # --------------------------------------------------------------------------- anchors
@@ -250,26 +242,26 @@ def assign_targets(anchors: Tensor, gt_boxes: Tensor, gt_classes: Tensor,
 # --------------------------------------------------------------------------- the head
 
 
-def _convgn(cin: int, cout: int, gn: bool) -> nn.Sequential:
-    norm = nn.GroupNorm(32, cout) if gn else nn.BatchNorm2d(cout)
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), norm)
-
-
 class AnchorHead(nn.Module):
     """LIGA-Stereo ``DetHead``: towers, output convs, losses, post-processing.
 
     Args:
-        head: towers (``num_convs`` x (3x3 conv no bias + GN(32)/BN + ReLU), separate for
-            cls and box), anchors, direction classifier, post-processing.
-        loss: the detection weights ``cls``, ``loc``, ``dir``, ``iou``, ``code_weights``,
-            ``focal_alpha``, ``focal_gamma``, ``smooth_l1_beta``.
-        voxel: the grid's x / y range (anchor positions) and x / y / z range (the GT
-            boxes kept for training).
+        head: the head's own section: towers (``num_convs`` x (3x3 conv no bias +
+            GN(32)/BN + ReLU), separate for cls and box), anchors, direction classifier,
+            post-processing.
         in_channels: BEV width (64).
         grid_shape: ``(Y, X)`` of the BEV map (304, 288 for KITTI).
+        point_range: ``(x0, y0, z0, x1, y1, z1)``, the voxel grid's range: its x / y
+            range places the anchors, and GT boxes without a corner inside it are
+            dropped in training.
+        weights: the weights of the terms ``cls``, ``loc``, ``dir``, ``iou`` (0 switches
+            a term off); ``code_weights``, ``focal_alpha``, ``focal_gamma``,
+            ``smooth_l1_beta``: as in :meth:`loss`.
         sync_normalizer: average the positive-anchor count over the processes when
             torch.distributed is initialised (the authors' ``dist_reduce_mean``); every
             process must then call :meth:`loss` together.
+
+    :meth:`from_config` maps a :class:`~mononerd.config.ModelConfig` to these arguments.
 
     Output convs: ``conv_cls`` 3x3 -> ``NA * C`` (bias ``-log(99)``, weights N(0, 0.1)),
     ``conv_box`` 3x3 -> ``NA * 7`` (weights N(0, 0.02), PyTorch's default bias),
@@ -279,17 +271,25 @@ class AnchorHead(nn.Module):
     ``conv_box``, ``conv_dir_cls``).
     """
 
-    def __init__(self, head: HeadConfig, loss: LossConfig, voxel: VoxelConfig,
-                 in_channels: int, grid_shape: tuple[int, int], *,
+    def __init__(self, head: HeadConfig, in_channels: int, grid_shape: tuple[int, int],
+                 point_range: Sequence[float], *,
+                 weights: Optional[Mapping[str, float]] = None,
+                 code_weights: Sequence[float] = (1.0,) * 7, focal_alpha: float = 0.25,
+                 focal_gamma: float = 2.0, smooth_l1_beta: float = 1.0 / 9.0,
                  sync_normalizer: bool = True):
         super().__init__()
-        self.cfg, self.loss_cfg = head, loss
+        self.cfg = head
+        self.weights = {"cls": 1.0, "loc": 0.5, "dir": 0.2, "iou": 1.0, **(weights or {})}
+        self.code_weights = tuple(code_weights)
+        self.focal_alpha, self.focal_gamma = focal_alpha, focal_gamma
+        self.smooth_l1_beta = smooth_l1_beta
         self.class_names = tuple(a.class_name for a in head.anchors)
         self.num_classes = C = len(head.anchors)
         self.grid_shape = (int(grid_shape[0]), int(grid_shape[1]))
         self.sync_normalizer = sync_normalizer
-        self.range = (voxel.x[0], voxel.y[0], voxel.z[0], voxel.x[1], voxel.y[1], voxel.z[1])
-        grid = generate_anchors(head.anchors, voxel.x, voxel.y, self.grid_shape)  # [Y,X,C,R,7]
+        self.range = tuple(point_range)
+        x_range, y_range = (self.range[0], self.range[3]), (self.range[1], self.range[4])
+        grid = generate_anchors(head.anchors, x_range, y_range, self.grid_shape)  # [Y,X,C,R,7]
         self.num_rotations = R = grid.shape[3]
         self.num_anchors_per_location = NA = C * R
         self.register_buffer("anchors", grid.reshape(-1, 7), persistent=False)
@@ -297,10 +297,12 @@ class AnchorHead(nn.Module):
 
         if head.num_convs > 0:
             self.rpn3d_cls_convs = nn.Sequential(*[
-                nn.Sequential(_convgn(in_channels, in_channels, head.gn), nn.ReLU(inplace=True))
+                nn.Sequential(conv_norm(in_channels, in_channels, gn=head.gn),
+                              nn.ReLU(inplace=True))
                 for _ in range(head.num_convs)])
             self.rpn3d_bbox_convs = nn.Sequential(*[
-                nn.Sequential(_convgn(in_channels, in_channels, head.gn), nn.ReLU(inplace=True))
+                nn.Sequential(conv_norm(in_channels, in_channels, gn=head.gn),
+                              nn.ReLU(inplace=True))
                 for _ in range(head.num_convs)])
         else:
             self.rpn3d_cls_convs = self.rpn3d_bbox_convs = nn.Identity()
@@ -310,6 +312,18 @@ class AnchorHead(nn.Module):
         nn.init.normal_(self.conv_cls.weight, std=0.1)
         nn.init.normal_(self.conv_box.weight, std=0.02)
         nn.init.constant_(self.conv_cls.bias, -math.log((1 - 0.01) / 0.01))
+
+    @classmethod
+    def from_config(cls, model: ModelConfig, in_channels: int, grid_shape: tuple[int, int],
+                    **kwargs) -> AnchorHead:
+        """The head of a model config: ``model.head``, the detection weights of
+        ``model.loss`` and the range of ``model.voxel``."""
+        v, lc = model.voxel, model.loss
+        return cls(model.head, in_channels, grid_shape,
+                   (v.x[0], v.y[0], v.z[0], v.x[1], v.y[1], v.z[1]),
+                   weights={"cls": lc.cls, "loc": lc.loc, "dir": lc.dir, "iou": lc.iou},
+                   code_weights=lc.code_weights, focal_alpha=lc.focal_alpha,
+                   focal_gamma=lc.focal_gamma, smooth_l1_beta=lc.smooth_l1_beta, **kwargs)
 
     # ------------------------------------------------------------------ forward
     def forward(self, features: Tensor) -> dict[str, Tensor]:
@@ -376,7 +390,7 @@ class AnchorHead(nn.Module):
         sum; a term with weight 0 is not computed and reported as 0), detached, plus
         ``num_pos`` (P, before the process average).
         """
-        lc = self.loss_cfg
+        lw = self.weights
         cls_logits = preds["cls_logits"].float()
         deltas = preds["box_deltas"].float()
         dir_logits = preds["dir_logits"].float()
@@ -393,35 +407,35 @@ class AnchorHead(nn.Module):
         zero = cls_logits.sum() * 0.0
         terms = {}
 
-        if lc.cls:
+        if lw["cls"]:
             one_hot = F.one_hot(labels.clamp(min=0), self.num_classes + 1)[..., 1:]
             w = (labels >= 0).float() / (P + NORMALIZER_CLAMP)
-            fl = sigmoid_focal_loss(cls_logits, one_hot.float(), lc.focal_alpha, lc.focal_gamma)
-            terms["cls"] = lc.cls * (fl * w[..., None]).sum() / B
+            fl = sigmoid_focal_loss(cls_logits, one_hot.float(), self.focal_alpha, self.focal_gamma)
+            terms["cls"] = lw["cls"] * (fl * w[..., None]).sum() / B
         else:
             terms["cls"] = zero
 
         anchors = self.anchors.unsqueeze(0).expand(B, -1, -1)[pos]
         d, tg = deltas[pos], t["reg_targets"][pos]
-        if lc.loc:
+        if lw["loc"]:
             ds, ts = sin_difference(d, tg)
-            cw = ds.new_tensor(lc.code_weights)
-            sl1 = smooth_l1((ds - ts) * cw, lc.smooth_l1_beta)
-            terms["loc"] = lc.loc * sl1.sum() / reg_norm / B
+            cw = ds.new_tensor(self.code_weights)
+            sl1 = smooth_l1((ds - ts) * cw, self.smooth_l1_beta)
+            terms["loc"] = lw["loc"] * sl1.sum() / reg_norm / B
         else:
             terms["loc"] = zero
-        if lc.dir:
+        if lw["dir"]:
             bins = direction_targets(tg[:, 6] + anchors[:, 6], self.cfg.dir_offset,
                                      self.cfg.num_dir_bins)
             ce = F.cross_entropy(dir_logits[pos], bins, reduction="sum")
-            terms["dir"] = lc.dir * ce / reg_norm / B
+            terms["dir"] = lw["dir"] * ce / reg_norm / B
         else:
             terms["dir"] = zero
-        if lc.iou and d.shape[0] > 0:
+        if lw["iou"] and d.shape[0] > 0:
             from mononerd.ops import iou_3d
 
             iou = iou_3d(ResidualCoder.decode(d, anchors), t["gt_boxes"][pos], aligned=True)
-            terms["iou"] = lc.iou * (1.0 - iou).sum() / reg_norm / B
+            terms["iou"] = lw["iou"] * (1.0 - iou).sum() / reg_norm / B
         else:
             terms["iou"] = zero + deltas.sum() * 0.0
         total = terms["cls"] + terms["loc"] + terms["dir"] + terms["iou"]
@@ -475,95 +489,3 @@ class AnchorHead(nn.Module):
             out.append({"boxes_lidar": torch.cat(keep_boxes), "scores": torch.cat(keep_scores),
                         "labels": torch.cat(keep_labels)})
         return out
-
-
-# --------------------------------------------------------------------------- KITTI output
-
-# the 12 edges of a box (corner indices of mononerd.geometry.box_corners_cam)
-_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
-                   [0, 4], [1, 5], [2, 6], [3, 7]])
-
-
-def _clipped_box_2d(P: np.ndarray, corners: np.ndarray, near: float) -> Optional[np.ndarray]:
-    """Unclipped 2D box of the part of one box (``corners [8, 3]``, camera-rect) with
-    homogeneous depth ``(P X)_3 >= near``; None if there is no such part."""
-    X = np.concatenate([corners, np.ones((8, 1))], axis=1)
-    w = X @ P[2]
-    front = w >= near
-    if not front.any():
-        return None
-    pts = [corners[front]]
-    a, b = _EDGES[:, 0], _EDGES[:, 1]
-    cross = front[a] != front[b]
-    if cross.any():
-        wa, wb = w[a[cross]], w[b[cross]]
-        t = (near - wa) / (wb - wa)
-        pts.append(corners[a[cross]] + t[:, None] * (corners[b[cross]] - corners[a[cross]]))
-    pts = np.concatenate(pts)
-    h = np.concatenate([pts, np.ones((len(pts), 1))], axis=1) @ P.T
-    uv = h[:, :2] / h[:, 2:3]
-    return np.concatenate([uv.min(0), uv.max(0)])
-
-
-def kitti_lines(boxes_lidar, scores, labels, class_names: Sequence[str], P2, crop, scale,
-                image_shape) -> list[str]:
-    """Detections of one frame -> KITTI ``label_2`` lines (with the score column).
-
-    Args:
-        boxes_lidar ``[N, 7]``, scores ``[N]``, labels ``[N]`` (0-based into
-            ``class_names``): :meth:`AnchorHead.detect`'s output (tensors or arrays).
-        P2: ``[3, 4]`` the camera matrix of the network input (after resize and crop).
-        crop: ``(top, left)`` of the crop in resized pixels; scale: the resize factor
-            (the batch's ``crop[b]``, ``scale[b]``).
-        image_shape: ``(H, W)`` of the original image.
-
-    The camera box (bottom centre, h w l, ry) comes from
-    :func:`mononerd.geometry.boxes_lidar_to_cam`, alpha from
-    :func:`mononerd.geometry.ry_to_alpha`. The 2D box encloses the projected 3D corners
-    in the **original** image: P2 with the crop and scale undone
-    (``P = A^-1 P2``, ``A = [[s, 0, -left], [0, s, -top], [0, 0, 1]]``), clipped to
-    ``[0, W-1] x [0, H-1]`` (:func:`mononerd.geometry.boxes_to_2d`). A box partly
-    behind the camera is first cut at the plane ``(P X)_3 = 0.01``. Boxes entirely
-    behind that plane, or whose 2D box is empty after clipping (entirely outside the
-    image), are dropped. Truncation and occlusion are written as -1.
-    """
-    from mononerd.data.kitti_format import format_label_line
-    from mononerd.geometry import box_corners_cam, boxes_lidar_to_cam, boxes_to_2d, ry_to_alpha
-
-    def np64(x):
-        if isinstance(x, Tensor):
-            x = x.detach().cpu().numpy()
-        return np.asarray(x, dtype=np.float64)
-
-    boxes = np64(boxes_lidar).reshape(-1, 7)
-    scores = np64(scores).reshape(-1)
-    labels = np64(labels).reshape(-1).astype(np.int64)
-    top, left = np64(crop).reshape(2)
-    s = float(np64(scale).reshape(()))
-    H, W = (int(v) for v in np64(image_shape).reshape(2))
-    A = np.array([[s, 0.0, -left], [0.0, s, -top], [0.0, 0.0, 1.0]])
-    P = np.linalg.solve(A, np64(P2).reshape(3, 4))
-
-    cam = boxes_lidar_to_cam(boxes)
-    box2d, ok = boxes_to_2d(P, cam, (H, W))
-    corners = box_corners_cam(cam)
-    lines = []
-    for i in range(len(cam)):
-        bb = box2d[i]
-        w = np.concatenate([corners[i], np.ones((8, 1))], axis=1) @ P[2]
-        if not np.all(w >= NEAR_PLANE):  # partly (or entirely) behind the camera
-            raw = _clipped_box_2d(P, corners[i], NEAR_PLANE)
-            if raw is None:
-                continue
-            bb = np.array([np.clip(raw[0], 0, W - 1), np.clip(raw[1], 0, H - 1),
-                           np.clip(raw[2], 0, W - 1), np.clip(raw[3], 0, H - 1)])
-            if not (bb[2] > bb[0] and bb[3] > bb[1]):
-                continue
-        elif not ok[i]:
-            continue
-        x, y, z, h, wd, ln, ry = cam[i]
-        alpha = float(ry_to_alpha(ry, x, z))
-        lines.append(format_label_line(
-            class_names[labels[i]], -1.0, -1, alpha, bb, (h, wd, ln), (x, y, z), float(ry),
-            float(scores[i])))
-    return lines

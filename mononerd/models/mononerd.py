@@ -18,7 +18,7 @@ from torch import nn
 from mononerd.config import Config
 from mononerd.models.aux2d import Aux2DHead
 from mononerd.models.bev import BEVBackbone
-from mononerd.models.head import AnchorHead, kitti_lines
+from mononerd.models.head import AnchorHead
 from mononerd.models.imitation import FeatureImitation, inbox_mask
 from mononerd.models.representation import Representation
 
@@ -31,16 +31,16 @@ class MonoNeRD(nn.Module):
     Training mode: ``model(batch)`` -> ``{"loss": scalar, "losses": {name: detached
     weighted term}}`` with the rendering terms (``rgb``, ``depth``, ``sdf``, and
     ``right_rgb`` with the other view) and the detection terms (``cls``, ``loc``,
-    ``dir``, ``iou``); ``loss`` is their sum. Needs the batch keys ``image``, ``P2``,
+    ``dir``, ``iou``); ``loss`` is their sum. Needs the batch keys ``image``, ``camera``,
     ``gt_boxes_lidar``, ``gt_classes`` and those of :class:`Representation` (the
     engine's training dataset drops boxes with truncation >= ``data.max_truncation``,
-    :func:`mononerd.engine.data.build_dataset`).
+    :func:`mononerd.engine.datasets.build_dataset`).
 
     Eval mode: ``{"detections": [per frame {"boxes_lidar" [N, 7], "scores" [N],
-    "labels" [N] (0-based into ``data.classes``), "kitti_lines" list[str]}],
-    "depth" [B, H, W], "rgb" [B, 3, H, W] (rendered at the input resolution; None
-    without the fields), "bev_density" [B, Y, X]}``. ``kitti_lines`` need ``crop``,
-    ``scale`` and ``image_shape`` in the batch (the camera of each sample).
+    "labels" [N] (0-based into ``data.classes``)}], "depth" [B, H, W], "rgb" [B, 3, H, W]
+    (rendered at the input resolution; None without the fields), "bev_density"
+    [B, Y, X]}``; :func:`mononerd.data.kitti_output.kitti_lines` writes a frame's
+    detections as KITTI label lines in the original image.
 
     Feature imitation of a LiDAR teacher (LIGA-Stereo; optional, on when
     ``model.loss.imitation > 0``): ``teacher`` is any module, with its weights loaded by
@@ -54,7 +54,7 @@ class MonoNeRD(nn.Module):
 
     The 2D auxiliary head (optional, on when ``model.loss.aux_2d > 0``;
     :mod:`mononerd.models.aux2d`): ATSS 2D detection on the neck's context map, trained
-    on ``gt_boxes_2d`` (with ``gt_boxes_cam`` and ``P2`` for the projected 3D centres);
+    on ``gt_boxes_2d`` (with ``gt_boxes_cam`` and the camera's P2 for the projected 3D centres);
     its loss is the term ``aux_2d`` and eval adds ``"detections_2d"``: per frame
     ``boxes [N, 4]`` (x1, y1, x2, y2 in input-image pixels), ``scores``, ``labels``.
     """
@@ -63,10 +63,10 @@ class MonoNeRD(nn.Module):
         super().__init__()
         self.cfg = cfg
         m = cfg.model
-        self.representation = Representation(m)
+        self.representation = Representation(m, return_context=m.loss.aux_2d > 0)
         nz, ny, nx = self.representation.grid.shape
         self.bev = BEVBackbone(m.channels * (nz // m.voxel.pool_z), m.bev.channels, m.bev.gn)
-        self.head = AnchorHead(m.head, m.loss, m.voxel, m.bev.channels, (ny, nx))
+        self.head = AnchorHead.from_config(m, m.bev.channels, (ny, nx))
         self.class_names = tuple(cfg.data.classes)
         self._teacher = [teacher.eval().requires_grad_(False)] if teacher is not None else []
         if m.loss.imitation:
@@ -101,12 +101,7 @@ class MonoNeRD(nn.Module):
             terms.update({k: v for k, v in det_terms.items() if k in ("cls", "loc", "dir", "iou")})
             loss = det_total + sum(losses.values(), torch.zeros((), device=det_total.device))
             return {"loss": loss, "losses": terms}
-        dets = self.head.detect(preds)
-        for b, det in enumerate(dets):
-            det["kitti_lines"] = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"],
-                                             self.class_names, batch["P2"][b], batch["crop"][b],
-                                             batch["scale"][b], batch["image_shape"][b])
-        out = {"detections": dets, "depth": rep["depth"], "rgb": rep["rgb"],
+        out = {"detections": self.head.detect(preds), "depth": rep["depth"], "rgb": rep["rgb"],
                "bev_density": rep.get("bev_density")}
         if aux is not None:
             out["detections_2d"] = self.aux_2d.detect(aux, tuple(batch["image"].shape[-2:]))

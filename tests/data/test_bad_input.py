@@ -63,7 +63,7 @@ def test_synthetic_never_overwrites_a_real_dataset(tmp_path, capsys):
     (own / S.MARKER).write_text(S._INCOMPLETE)
     (own / "training" / "image_2" / "000001.png").unlink()
     from mononerd.config import load_config
-    from mononerd.engine.data import ensure_data
+    from mononerd.engine.datasets import ensure_data
 
     ensure_data(load_config(_config(tmp_path / "own.yaml", own, synthetic=True)), progress=False)
     assert (own / "training" / "image_2" / "000001.png").is_file()
@@ -127,7 +127,7 @@ def test_empty_split_and_foreign_class_names(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "val.txt: the split file of 'val' is empty" in err
     from mononerd.config import load_config
-    from mononerd.engine.data import prepare_data
+    from mononerd.engine.datasets import prepare_data
 
     labels = root / "training" / "label_2"
     (labels / "000000.txt").write_text(LABELS[0] + "\n" + LABELS[0].replace("Car", "Kar") + "\n")
