@@ -119,6 +119,54 @@ def make_waymo_frames(num_frames: int, seed: int = 0, gt_per_frame: float = 6.0,
     return frames
 
 
+def make_crowded_frames(num_frames: int, seed: int = 0, copies: float = 0.3) -> list:
+    """``num_frames`` crowded frames with exact copies: the case where the assignment
+    has ties that the solver's order of operations decides.
+
+    Per frame 0-24 GT (40 % Vehicle, 45 % Pedestrian, 15 % Cyclist) around one
+    point (sigma 2 m, so boxes overlap), 0-3 jittered predictions per GT (20 %
+    with the heading flipped, 10 % of another class), of which a fraction
+    ``copies`` are exact copies of the prediction before them (half of these
+    with the heading turned by pi); GT point counts 0-29, difficulty labels 0,
+    1, 2; scores uniform, half of them on the 0.01 grid. Deterministic in
+    ``seed``.
+    """
+    rng = np.random.default_rng(seed)
+    names = np.array(CLASSES)
+    frames = []
+    for f in range(num_frames):
+        n = int(rng.integers(0, 25))
+        cls = names[rng.choice(3, size=n, p=[0.4, 0.45, 0.15])]
+        centre = rng.uniform([5.0, -10.0], [60.0, 10.0])
+        size = np.array([_SIZES[c] for c in cls]).reshape(n, 3) * rng.normal(1, 0.1, (n, 3))
+        gt = np.column_stack([centre + rng.normal(0, 2.0, (n, 2)), rng.normal(1.0, 0.2, n),
+                              size, rng.uniform(-4.0, 4.0, n)])
+        pb, ps, pc = [], [], []
+        for i in range(n):
+            for _ in range(int(rng.integers(0, 4))):
+                if pb and rng.random() < copies:
+                    box = np.array(pb[-1])
+                    box[6] += np.pi * rng.integers(2)
+                else:
+                    box = gt[i].copy()
+                    box[:3] += rng.normal(0, 0.15, 3)
+                    box[3:6] *= rng.normal(1, 0.05, 3)
+                    box[6] += rng.normal(0, 0.5) + (np.pi if rng.random() < 0.2 else 0.0)
+                pb.append(box)
+                pc.append(str(cls[i]) if rng.random() > 0.1 else str(names[rng.integers(3)]))
+                s = float(rng.random())
+                ps.append(round(s, 2) if rng.random() < 0.5 else s)
+        frame: dict[str, Any] = {"frame_id": f"crowd_{seed}_{f:06d}"}
+        if n:
+            frame.update(gt_boxes=gt.tolist(), gt_classes=cls.tolist(),
+                         gt_num_points=rng.integers(0, 30, n).tolist(),
+                         gt_difficulty=rng.choice([0, 0, 1, 2], n).tolist())
+        if pb:
+            frame.update(pred_boxes=np.asarray(pb).tolist(), pred_scores=ps, pred_classes=pc)
+        frames.append(frame)
+    return frames
+
+
 def official_available() -> bool:
     """True where ``waymo_open_dataset``'s metric op imports."""
     try:
@@ -227,20 +275,28 @@ def max_difference(a: dict, b: dict) -> float:
 
 
 def compare(num_sets: int = 20, frames_per_set: int = 200, seed: int = 1000,
-            verbose: bool = True) -> list:
-    """Ours vs the op on ``num_sets`` generated sets (half of them with edge cases,
-    sizes from 1 to ``frames_per_set`` frames). Returns ``[(seed, frames, max |diff|)]``."""
+            verbose: bool = True, crowded: Optional[float] = None) -> list:
+    """Ours vs the op on ``num_sets`` generated sets, sizes from 1 to
+    ``frames_per_set`` frames: :func:`make_waymo_frames` (half of the sets with edge
+    cases) or, with ``crowded`` set, :func:`make_crowded_frames` with that fraction
+    of exact copies. Returns ``[(seed, frames, max |diff|)]``."""
     out = []
     rng = np.random.default_rng(seed)
     for s in range(num_sets):
         n = int(rng.integers(1, frames_per_set + 1))
-        frames = make_waymo_frames(n, seed=seed + s, gt_per_frame=float(rng.uniform(1, 10)),
-                                   fp_per_frame=float(rng.uniform(0, 8)),
-                                   edge_cases=bool(s % 2))
+        if crowded is None:
+            what = f"edge cases {bool(s % 2)}"
+            frames = make_waymo_frames(n, seed=seed + s,
+                                       gt_per_frame=float(rng.uniform(1, 10)),
+                                       fp_per_frame=float(rng.uniform(0, 8)),
+                                       edge_cases=bool(s % 2))
+        else:
+            what = f"crowded, {crowded:.0%} copies"
+            frames = make_crowded_frames(n, seed=seed + s, copies=crowded)
         d = max_difference(evaluate(frames), official_evaluate(frames))
         out.append((seed + s, n, d))
         if verbose:
-            print(f"set {s}: seed {seed + s}, {n} frames, edge cases {bool(s % 2)}: "
+            print(f"set {s}: seed {seed + s}, {n} frames, {what}: "
                   f"max |ours - op| = {d:.3g}", flush=True)
     return out
 
@@ -292,11 +348,14 @@ def main(argv: Optional[list] = None) -> int:
     parser.add_argument("--sets", type=int, default=20)
     parser.add_argument("--frames", type=int, default=200, help="most frames per set")
     parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--crowded", type=float, default=None, metavar="COPIES",
+                        help="crowded frames (make_crowded_frames) with this fraction of "
+                             "exact copies among the predictions, e.g. 0.3")
     args = parser.parse_args(argv)
     if not official_available():
         print("waymo_open_dataset is not installed here")
         return 1
-    res = compare(args.sets, args.frames, args.seed)
+    res = compare(args.sets, args.frames, args.seed, crowded=args.crowded)
     print(f"{len(res)} sets, {sum(n for _, n, _ in res)} frames: "
           f"max |ours - op| = {max(d for _, _, d in res):.3g}")
     return 0

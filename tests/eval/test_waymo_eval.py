@@ -18,6 +18,7 @@ import pytest
 
 from mononerd.benchmarks.eval_waymo import (
     compare,
+    make_crowded_frames,
     make_waymo_frames,
     max_difference,
     official_available,
@@ -234,6 +235,41 @@ def test_tied_predictions_go_to_the_first_listed_as_in_the_op():
     assert _ap(res, level="LEVEL_1")[0] == pytest.approx(0.5, abs=1e-6)
 
 
+
+def test_a_tie_is_decided_by_an_unmatched_prediction_listed_before_as_in_the_op():
+    # one prediction, two identical GT (LEVEL_2 first), as above, plus a prediction
+    # that matches nothing (score 0.6): listed first, its all-zero row takes column
+    # 0 in the op's solver, so the good prediction is matched to the LEVEL_1 GT; listed
+    # last, it changes nothing. The op's numbers (LEVEL_1 AP 0.5 / 0.25; LEVEL_2 0.25):
+    a, fp, good = _box(10.0), _box(40.0), _box(10.2)
+    gt = [(a, "Vehicle", 3), (a, "Vehicle", 50)]
+    for pred, l1 in (([(fp, "Vehicle", 0.6), (good, "Vehicle", 0.5)], 0.5000000596046448),
+                     ([(good, "Vehicle", 0.5), (fp, "Vehicle", 0.6)], 0.2500000298023224)):
+        res = W.evaluate([_frame(gt=gt, pred=pred)])
+        assert _ap(res, level="LEVEL_1") == (l1, l1)
+        assert _ap(res, level="LEVEL_2") == (0.2500000298023224, 0.2500000298023224)
+
+
+def test_exact_copies_tied_to_two_gt_are_assigned_as_in_the_op():
+    # three predictions with equal quantised weights to both GT (522931 and 531214;
+    # the last two exact copies, the first turned by pi), scores 0.43, 0.79, 0.33: the
+    # op's solver gives the better GT to the first row of each cutoff's matrix, which
+    # decides the heading accuracies. SciPy's solver chose another of the equal-weight
+    # assignments here (APH 0.42399). The op's numbers, equal to the last bit:
+    gt = [([22.2396, -3.1043, 1.0476, 1.0319, 0.8481, 1.5782, -1.5918], "Pedestrian", 7, 0),
+          ([22.0452, -3.1561, 1.0803, 0.977, 0.9119, 1.7868, -3.229], "Pedestrian", 10, 1)]
+    box = [22.1068, -3.3093, 1.0629, 1.0322, 0.8273, 1.5094]
+    pred = [(box + [-1.9832], "Pedestrian", 0.43), (box + [1.1584], "Pedestrian", 0.79),
+            (box + [1.1584], "Pedestrian", 0.33)]
+    ious = W.box_iou_3d(np.array([p[0] for p in pred])[:, None], np.array([g[0] for g in gt]))
+    assert np.all(np.floor(ious * np.float32(1e6) + 0.5) == [[522931, 531214]])
+    res = W.evaluate([_frame(gt=gt, pred=pred)])
+    for level in W.LEVELS:
+        for rng in ("ALL", "[0, 30)"):
+            assert _ap(res, "Pedestrian", "iou_0.5", level, rng) == (1.0000001192092896,
+                                                                     0.3810981810092926)
+
+
 # --------------------------------------------------------------------------- ranges
 def test_range_buckets_are_3d_and_half_open():
     boxes = np.array([_box(29.99), _box(29.99, z=1.0), _box(30.0), _box(49.999),
@@ -408,6 +444,14 @@ def test_generated_frames_are_valid_and_the_bench_row_runs():
     assert frames == make_waymo_frames(30, seed=3, edge_cases=True)
     for i, f in enumerate(frames):
         W.validate_frame(f, i)
+    crowd = make_crowded_frames(20, seed=5)
+    assert crowd == make_crowded_frames(20, seed=5)
+    copies = 0
+    for i, f in enumerate(crowd):
+        W.validate_frame(f, i)
+        boxes = [tuple(b[:6]) for b in f.get("pred_boxes", [])]
+        copies += len(boxes) - len(set(boxes))
+    assert copies > 0
     (row,) = rows(quick=True)
     assert row.op == "eval_waymo" and row.values["ours"] > 0
     if not official_available():
@@ -418,3 +462,9 @@ def test_generated_frames_are_valid_and_the_bench_row_runs():
 def test_matches_the_official_op_on_generated_frames():
     res = compare(num_sets=4, frames_per_set=40, seed=77, verbose=False)
     assert max(d for _, _, d in res) <= 1e-6
+
+
+@pytest.mark.skipif(not official_available(), reason="waymo_open_dataset is not installed")
+def test_matches_the_official_op_on_crowded_frames_with_exact_copies():
+    res = compare(num_sets=3, frames_per_set=30, seed=34, verbose=False, crowded=0.3)
+    assert max(d for _, _, d in res) == 0.0
