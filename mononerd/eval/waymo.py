@@ -37,8 +37,11 @@ The rules, in order:
    ``round(float32(iou) * 1e6)`` for pairs with ``iou >= threshold`` (0 else);
    pairs under the threshold are then dropped. IoU of a prediction and a GT of
    another class is 0. Matching is redone at every cutoff (it need not be
-   nested); it is solved once per distinct set of predictions, per connected
-   component of the graph of matchable pairs.
+   nested); it changes only where a prediction enters the set. Where a
+   connected component of the graph of matchable pairs has one prediction, or
+   one GT, and no two equal weights, its maximum-weight matching is unique and
+   taken directly; every other component is solved by the op's own algorithm
+   (see *Ties* below).
 5. *IoU* (``ComputeIoU3d``): rotated BEV intersection (convex clipping) times the
    overlap of the closed z intervals, over ``l w h + l' w' h' - intersection``,
    clamped to [0, 1]; 0 when a length, width or height is <= 0.01 or >= 1e6, or
@@ -60,12 +63,18 @@ The rules, in order:
    recall-0 point takes the precision of the point before it; trapezoid rule.
    APH is the same with P_H.
 
-Ties in the assignment (equal weights, e.g. identical duplicate boxes): where
-one GT is contested, the first-listed prediction of the best weight takes it,
-and where one prediction is, the first-listed GT (the op's choices in probes);
-in larger components ties are broken by ``scipy.optimize.linear_sum_assignment``,
-which may differ from the op's choice. Scores are used as given (no
-sigmoid; OpenPCDet applies one outside the op when a score is > 1).
+*Ties* in the assignment (several maximum-weight matchings, e.g. with exact
+copies of a box) are broken as the op breaks them: :func:`_op_hungarian` runs
+the op's Kuhn-Munkres solver (``metrics/hungarian.cc``) step by step, in the
+same order of operations, on the matrix the op builds (``metrics/matcher.cc``):
+rows = the frame's predictions of the shard with ``score >= c``, columns = its
+GT of the shard, both in input order, zero-padded to a square. That whole
+matrix is used, not only the tied component: a prediction that matches
+nothing still takes a column in the solver and so can decide a tie elsewhere
+in the frame. It runs for every component with several predictions and
+several GT, or with equal weights, once per distinct set of the frame's
+predictions in the shard. Scores are used as given (no sigmoid; OpenPCDet
+applies one outside the op when a score is > 1).
 """
 
 from __future__ import annotations
@@ -651,8 +660,9 @@ def _match_records(p_k: np.ndarray, p_group: np.ndarray, g_group: np.ndarray,
     """Matches over all cutoffs, as records ``(p, g, lo, hi)``: prediction ``p`` is
     matched to GT ``g`` at cutoff indices ``lo <= i < hi``.
 
-    ``p_group`` / ``g_group``: the matching group (frame and shard) of each
-    prediction / GT, in the op's order; ``ep, eg, ew``: the matchable pairs (IoU
+    ``p_k``: per prediction, the number of cutoffs it is present at (cutoff ``i``
+    iff ``i < p_k``); ``p_group`` / ``g_group``: the matching group (frame and
+    shard) of each prediction / GT, in the op's order; ``ep, eg, ew``: the matchable pairs (IoU
     >= threshold, same group) and their integer weights. The op solves one
     assignment per group and cutoff over all its predictions (rows) and GT
     (columns). Where a connected component of the graph of matchable pairs has
@@ -662,7 +672,8 @@ def _match_records(p_k: np.ndarray, p_group: np.ndarray, g_group: np.ndarray,
     (several predictions and several GT, or equal weights) is solved as the op
     does: :func:`_op_hungarian` on its group's whole matrix (every prediction
     present at the cutoff and every GT of the group, zero weights included:
-    they decide ties too), once per distinct set of the group's predictions.
+    they decide ties too), once per distinct set of the group's predictions at
+    the cutoffs where a prediction of such a component is present.
     """
     z = np.zeros(0, np.int64)
     if ep.size == 0:
