@@ -231,6 +231,12 @@ def atss_assign(anchors: Tensor, level_counts: Sequence[int], gt_boxes: Tensor,
     (unbiased) standard deviation of the candidates' IoUs and its centre lies inside
     the GT box by more than 0.01 px. An anchor positive for several GTs takes the one
     of highest IoU. Returns the GT index of every anchor [A] (-1: background).
+
+    The distances are ``sqrt((c - p)^2 summed over x, y)`` from the coordinate differences,
+    as mmdetection's ``ATSSAssigner``; before, ``torch.cdist`` (matrix-multiply mode,
+    ``|c|^2 + |p|^2 - 2 c.p``) erred by up to ~0.03 px in float32 at image widths of
+    1280 and could pick a farther anchor as the ``topk``-th candidate (a float-rounding
+    change of the assignment, only where two candidates are that close to a tie).
     """
     A, N = anchors.shape[0], gt_boxes.shape[0]
     assigned = torch.full((A,), -1, dtype=torch.long, device=anchors.device)
@@ -238,7 +244,9 @@ def atss_assign(anchors: Tensor, level_counts: Sequence[int], gt_boxes: Tensor,
         return assigned
     iou = iou_aligned_bev(anchors, gt_boxes)                                  # [A, N]
     centres = (anchors[:, :2] + anchors[:, 2:]) * 0.5
-    dist = torch.cdist(centres, gt_points.to(centres.dtype))                  # [A, N]
+    # exact differences (as mmdetection's ATSSAssigner): torch.cdist's matrix-multiply
+    # mode errs by ~0.03 px at x ~ 1000 in float32 and can swap the topk-th candidate
+    dist = (centres[:, None, :] - gt_points.to(centres.dtype)[None]).pow(2).sum(-1).sqrt()
     candidates, start = [], 0
     for n in level_counts:
         k = min(topk, n)

@@ -53,11 +53,21 @@ def limit_period(val: Tensor, offset: float = 0.5, period: float = math.pi) -> T
 
 def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25,
                        gamma: float = 2.0) -> Tensor:
-    """Sigmoid focal loss per element (``targets`` in {0, 1}, same shape as ``logits``)."""
-    p = torch.sigmoid(logits)
+    """Sigmoid focal loss per element (``targets`` in {0, 1}, same shape as ``logits``).
+
+    Computed as ``alpha_t (t sigmoid(-x) + (1 - t) sigmoid(x))^gamma (t softplus(-x) +
+    (1 - t) softplus(x))`` (``softplus(x) = log1p(exp(x))``): every factor keeps its
+    relative precision for logits of either sign (tested against float64 on [-30, 30]).
+    OpenPCDet's ``SigmoidFocalClassificationLoss`` (the authors' anchor head) takes the
+    BCE as ``max(x, 0) - x t + log1p(exp(-|x|))`` but ``1 - p_t`` as ``1 - sigmoid(x)``
+    for targets 1 (0 in float32 from x ~ 17); mmdetection's CPU ``py_sigmoid_focal_loss``
+    (the 2D head's) the same ``1 - p_t`` and ``F.binary_cross_entropy_with_logits``, which
+    rounds ``log(1 + exp(x))`` for targets 0 (relative error > 1e-5 below x ~ -5, 0 from
+    x ~ -17). Equal to both in exact arithmetic; the values differ by float rounding.
+    """
     alpha_t = targets * alpha + (1.0 - targets) * (1.0 - alpha)
-    p_not_t = targets * (1.0 - p) + (1.0 - targets) * p  # 1 - p_t
-    bce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_not_t = targets * torch.sigmoid(-logits) + (1.0 - targets) * torch.sigmoid(logits)
+    bce = targets * F.softplus(-logits) + (1.0 - targets) * F.softplus(logits)
     return alpha_t * p_not_t.pow(gamma) * bce
 
 
