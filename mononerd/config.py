@@ -34,6 +34,7 @@ __all__ = [
     "FieldsConfig",
     "FrustumConfig",
     "HeadConfig",
+    "LidarTeacherConfig",
     "LossConfig",
     "ModelConfig",
     "RenderConfig",
@@ -264,13 +265,34 @@ class LossConfig:
 
 
 @dataclass
+class LidarTeacherConfig:
+    """The built-in LiDAR teacher (``model.kind: lidar_teacher``,
+    :class:`mononerd.models.LidarTeacher`): the frame's LiDAR points averaged per voxel of
+    the student's grid (``point_features`` 3: x, y, z as LIGA's released teacher; 4 adds
+    the reflectance), then dense 3D conv stages (the stage widths ``widths``, each of
+    ``blocks`` 3x3x3 conv + BatchNorm3d (``norm_eps``, ``norm_momentum``) + ReLU, the first
+    with stride ``z_strides`` along the height; the product of ``z_strides`` must be
+    ``voxel.pool_z``) and a 1x1 conv to ``model.channels``: the student's ``volume``."""
+
+    point_features: int = 3
+    widths: tuple[int, ...] = (16, 16, 32, 64, 64)
+    blocks: tuple[int, ...] = (1, 1, 3, 3, 3)
+    z_strides: tuple[int, ...] = (1, 1, 2, 2, 1)
+    norm_eps: float = 1e-3
+    norm_momentum: float = 0.01
+
+
+@dataclass
 class ModelConfig:
     """The detector. ``channels``: the frustum / voxel feature width (32).
     ``ops_backend``: backend of every fused op (auto | torch | cpp | triton).
     ``channels_last``: run the voxel sampling on channels-last-3d features.
     ``recompute``: parts whose activations are recomputed in the backward instead of
-    kept (less memory, one more forward of them): any of ``"backbone"``."""
+    kept (less memory, one more forward of them): any of ``"backbone"``.
+    ``kind``: the model the engine builds, ``mononerd`` (:class:`mononerd.models.MonoNeRD`)
+    or ``lidar_teacher`` (:class:`mononerd.models.LidarTeacher`, of ``lidar_teacher``)."""
 
+    kind: str = "mononerd"
     channels: int = 32
     ops_backend: str = "auto"
     channels_last: bool = False
@@ -284,6 +306,7 @@ class ModelConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     aux_2d: Aux2DConfig = field(default_factory=Aux2DConfig)
+    lidar_teacher: LidarTeacherConfig = field(default_factory=LidarTeacherConfig)
 
 
 # --------------------------------------------------------------------------- training
@@ -332,6 +355,7 @@ class Config:
 RECOMPUTABLE = ("backbone",)  # model.recompute entries
 _CHOICES = {
     ("model", "ops_backend"): ("auto", "torch", "cpp", "triton"),
+    ("model", "kind"): ("mononerd", "lidar_teacher"),
     ("model", "frustum", "lifting"): ("qkv", "cat"),
 }
 
@@ -492,6 +516,31 @@ def _validate(cfg: Config, file: str) -> None:
                          f"got {', '.join(map(repr, bad))}")
     if cfg.train.batch_size < 1:
         raise ValueError(f"{file}: train.batch_size must be >= 1")
+    if m.kind == "lidar_teacher":
+        _validate_lidar_teacher(m, file)
+
+
+def _validate_lidar_teacher(m: ModelConfig, file: str) -> None:
+    t = m.lidar_teacher
+    if not len(t.widths) == len(t.blocks) == len(t.z_strides) >= 1:
+        raise ValueError(f"{file}: model.lidar_teacher.widths, blocks and z_strides must have "
+                         f"the same length >= 1, got {len(t.widths)}, {len(t.blocks)}, "
+                         f"{len(t.z_strides)}")
+    if min(t.widths) < 1 or min(t.blocks) < 1 or min(t.z_strides) < 1:
+        raise ValueError(f"{file}: model.lidar_teacher.widths, blocks and z_strides must be >= 1")
+    prod = 1
+    for z in t.z_strides:
+        prod *= z
+    if prod != m.voxel.pool_z:
+        raise ValueError(f"{file}: the product of model.lidar_teacher.z_strides ({prod}) must be "
+                         f"model.voxel.pool_z ({m.voxel.pool_z}), so that the teacher's volume "
+                         f"has the student's height")
+    if t.point_features not in (3, 4):
+        raise ValueError(f"{file}: model.lidar_teacher.point_features must be 3 (x, y, z) or 4 "
+                         f"(with the reflectance), got {t.point_features}")
+    if m.loss.imitation or m.loss.aux_2d:
+        raise ValueError(f"{file}: model.kind lidar_teacher has no imitation or 2D head: "
+                         f"model.loss.imitation and model.loss.aux_2d must be 0")
 
 
 def load_config(path: Union[str, os.PathLike, None] = "kitti", **overrides: Any) -> Config:

@@ -5,7 +5,10 @@ detector's contract: ``model(batch)`` on a :func:`mononerd.data.collate_kitti`
 batch returns ``{"loss", "losses": {name: 0-dim}}`` in training mode and
 ``{"detections": [...], "depth", "rgb", "bev_density"}`` in eval mode.
 On the command line ``--model MODULE:NAME`` names another factory, and ``mononerd train
---teacher MODULE:NAME`` the factory of a LiDAR teacher for feature imitation.
+--teacher MODULE:NAME`` the factory of a LiDAR teacher for feature imitation
+(``--teacher-ckpt RUN/last.pt``: the built-in :class:`mononerd.models.LidarTeacher`
+trained with ``mononerd train``, :func:`checkpoint_teacher`). Without a factory the
+config's ``model.kind`` picks the model (:data:`MODEL_KINDS`).
 """
 
 from __future__ import annotations
@@ -19,11 +22,12 @@ import torch
 
 from mononerd.config import Config
 
-__all__ = ["ModelFactory", "build_model", "build_teacher", "resolve_model_factory",
-           "seed_everything"]
+__all__ = ["MODEL_KINDS", "ModelFactory", "build_model", "build_teacher", "checkpoint_teacher",
+           "resolve_model_factory", "seed_everything", "teacher_factory"]
 
 ModelFactory = Callable[[Config], torch.nn.Module]
 DEFAULT_MODEL = "mononerd.models:MonoNeRD"
+MODEL_KINDS = {"mononerd": DEFAULT_MODEL, "lidar_teacher": "mononerd.models:LidarTeacher"}
 
 
 def resolve_model_factory(spec: Union[str, ModelFactory, None] = None) -> ModelFactory:
@@ -53,9 +57,9 @@ def build_model(
 ) -> torch.nn.Module:
     """``factory(cfg)`` (``factory(cfg, teacher=teacher)`` with a teacher) after seeding
     every RNG with ``seed`` (default ``cfg.train.seed``), so the initial weights are a
-    function of the seed."""
+    function of the seed. Without ``factory``: that of ``cfg.model.kind``."""
     seed_everything(cfg.train.seed if seed is None else seed)
-    build = resolve_model_factory(factory)
+    build = resolve_model_factory(factory or MODEL_KINDS[cfg.model.kind])
     return build(cfg) if teacher is None else build(cfg, teacher=teacher)
 
 
@@ -68,3 +72,49 @@ def build_teacher(cfg: Config, factory: Union[str, ModelFactory], device=None) -
         raise ValueError(f"the teacher factory {factory!r} returned "
                          f"{type(teacher).__name__}, not a torch.nn.Module")
     return teacher.to(device).eval().requires_grad_(False)
+
+
+def checkpoint_teacher(path) -> ModelFactory:
+    """The factory ``cfg -> LidarTeacher`` of a ``mononerd train`` checkpoint of the
+    built-in LiDAR teacher (``model.kind: lidar_teacher``; its config is in the
+    checkpoint) with its weights, returning only ``{"bev", "volume"}``
+    (``features_only``). The factory checks that the teacher's features have the shapes
+    of the student ``cfg``'s (grid, ``pool_z``, ``channels``, ``bev.channels``) and raises
+    :class:`ValueError` naming the file otherwise."""
+    from mononerd.config import config_from_dict
+    from mononerd.engine.checkpoint import load_checkpoint
+    from mononerd.models.teacher import LidarTeacher
+
+    def build(cfg: Config) -> torch.nn.Module:
+        state = load_checkpoint(path)
+        tcfg = config_from_dict(state.get("config", {}), str(path))
+        if tcfg.model.kind != "lidar_teacher":
+            raise ValueError(f"{path}: not a LiDAR teacher checkpoint (model.kind is "
+                             f"{tcfg.model.kind!r}, expected 'lidar_teacher')")
+        t, s = tcfg.model, cfg.model
+        mine = (t.voxel.x, t.voxel.y, t.voxel.z, t.voxel.voxel_size, t.voxel.pool_z,
+                t.channels, t.bev.channels)
+        theirs = (s.voxel.x, s.voxel.y, s.voxel.z, s.voxel.voxel_size, s.voxel.pool_z,
+                  s.channels, s.bev.channels)
+        if mine != theirs:
+            raise ValueError(f"{path}: the teacher's features do not fit the student's: "
+                             f"(voxel x, y, z, voxel_size, pool_z, channels, bev.channels) "
+                             f"are {mine} for the teacher and {theirs} for the student")
+        teacher = LidarTeacher(tcfg)
+        try:
+            teacher.load_state_dict(state["model"])
+        except RuntimeError as exc:
+            raise ValueError(f"{path}: the weights do not fit its LiDAR teacher: {exc}") from None
+        teacher.features_only = True
+        return teacher
+
+    return build
+
+
+def teacher_factory(spec: Optional[str] = None, ckpt=None):
+    """The teacher option of ``mononerd train``: ``--teacher MODULE:NAME`` (``spec``) or
+    ``--teacher-ckpt PATH`` (``ckpt``, :func:`checkpoint_teacher`), at most one of them;
+    None without either."""
+    if spec and ckpt:
+        raise ValueError("pass either --teacher MODULE:NAME or --teacher-ckpt PATH, not both")
+    return checkpoint_teacher(ckpt) if ckpt else spec

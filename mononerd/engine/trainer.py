@@ -429,6 +429,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--teacher", default=None, metavar="MODULE:NAME",
                         help="LiDAR teacher factory (cfg -> nn.Module with its weights "
                              "loaded) for feature imitation (model.loss.imitation > 0)")
+    parser.add_argument("--teacher-ckpt", default=None, metavar="CKPT",
+                        help="the built-in LiDAR teacher's checkpoint (RUN/last.pt of a "
+                             "model.kind: lidar_teacher run) for feature imitation")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")  # fmt: skip
 
 
@@ -446,13 +449,15 @@ def config_overrides(args: argparse.Namespace) -> dict[str, Any]:
 def run_cli(args: argparse.Namespace) -> int:
     from mononerd.data.kitti_format import KittiFormatError
     from mononerd.engine.checkpoint import CheckpointError
+    from mononerd.engine.model import teacher_factory
 
     try:
         cfg = load_config(args.config, **config_overrides(args))
         res = train(cfg, args.out, resume=args.resume, max_steps=args.max_steps,
                     device=args.device, workers=args.workers, model_factory=args.model,
                     progress=not args.quiet, evaluate=not args.no_eval,
-                    overwrite=args.overwrite, teacher_factory=args.teacher)  # fmt: skip
+                    overwrite=args.overwrite,
+                    teacher_factory=teacher_factory(args.teacher, args.teacher_ckpt))
     except KeyboardInterrupt:
         return 130
     except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:

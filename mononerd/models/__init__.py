@@ -9,9 +9,11 @@
 - :mod:`~mononerd.models.representation`: the above assembled
 - :mod:`~mononerd.models.bev`, :mod:`~mononerd.models.head`: BEV backbone, anchor head
 - :mod:`~mononerd.models.mononerd`: :class:`MonoNeRD`, the whole detector
+- :mod:`~mononerd.models.teacher`: :class:`LidarTeacher`, the built-in LiDAR teacher
 """
 
 from mononerd.models.mononerd import MonoNeRD, count_parameters
 from mononerd.models.representation import Representation
+from mononerd.models.teacher import LidarTeacher
 
-__all__ = ["MonoNeRD", "Representation", "count_parameters"]
+__all__ = ["LidarTeacher", "MonoNeRD", "Representation", "count_parameters"]
