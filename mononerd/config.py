@@ -221,7 +221,9 @@ class Aux2DConfig:
     level around the projected 3D box centre when ``use_3d_center``); losses: sigmoid focal
     (``loss.focal_alpha`` / ``focal_gamma``) x ``cls_weight``, GIoU x ``bbox_weight``,
     centerness BCE x ``centerness_weight``; post-processing: ``nms_pre`` per level,
-    ``score_threshold``, class-wise NMS at ``nms_threshold``, ``max_per_image``."""
+    ``score_threshold``, class-wise NMS at ``nms_threshold``, ``max_per_image``.
+    ``targets``: the GT 2D boxes, ``projected`` (the 2D boxes of the projected 3D boxes,
+    the authors') or ``label`` (the label's 2D boxes)."""
 
     branch: tuple[int, int] = (128, 32)
     fpn_channels: int = 64
@@ -239,6 +241,7 @@ class Aux2DConfig:
     nms_threshold: float = 0.6
     nms_pre: int = 1000
     max_per_image: int = 100
+    targets: str = "projected"
 
 
 @dataclass
@@ -356,6 +359,7 @@ RECOMPUTABLE = ("backbone",)  # model.recompute entries
 _CHOICES = {
     ("model", "ops_backend"): ("auto", "torch", "cpp", "triton"),
     ("model", "kind"): ("mononerd", "lidar_teacher"),
+    ("model", "aux_2d", "targets"): ("projected", "label"),
     ("model", "frustum", "lifting"): ("qkv", "cat"),
 }
 

@@ -22,6 +22,9 @@ eval its 2D detections are returned next to the 3D ones. The layers, with the au
 
 Targets and losses (:meth:`Aux2DHead.loss`):
 
+- GT boxes (``targets``): ``"projected"`` (the authors', ``stereo_dataset_template.py``):
+  :func:`projected_boxes_2d` of the 3D boxes ``gt_boxes_cam`` through the input's
+  ``P2``, clipped to the input image; ``"label"``: the label's 2D boxes ``gt_boxes_2d``;
 - anchors: one square anchor of side ``anchor_scale x s`` centred at ``(s j, s i)`` of
   every feature pixel (i, j) of the level of stride ``s`` (mmdetection's generator
   with ``center_offset = 0``);
@@ -54,7 +57,7 @@ from mononerd.models.representation import init_weights
 
 __all__ = ["SemanticBranch", "FPN", "ATSSHead", "Aux2DHead", "DeltaXYWHCoder",
            "level_anchors", "atss_assign", "centerness_target", "giou_aligned",
-           "project_centres"]
+           "project_centres", "projected_boxes_2d"]
 
 # mmdetection's bound on |log(w / w_anchor)| when decoding
 _MAX_RATIO = abs(math.log(16.0 / 1000.0))
@@ -220,6 +223,47 @@ def project_centres(boxes_cam: Tensor, P2: Tensor, fallback: Tensor) -> Tensor:
 
 
 @torch.no_grad()
+def projected_boxes_2d(boxes_cam: Tensor, P2: Tensor, image_hw, size: int = 7
+                       ) -> tuple[Tensor, Tensor]:
+    """The authors' 2D targets (``boxes3d_kitti_camera_to_imageboxes`` with
+    ``fix_neg_z_bug``): ``(boxes [N, 4] (x1, y1, x2, y2), valid [N])`` of camera boxes
+    ``[N, 7]`` (x, y, z, h, w, l, ry; bottom centre) through ``P2 [3, 4]``.
+
+    The ``size^3`` points of a regular grid over each box (corners included: the local
+    offsets ``linspace(-1/2, 1/2, size)`` times (l, h, w), the height upwards from the
+    bottom) are projected as the authors' ``rect_to_img``: ``u = P2[0] [X; 1] / z``,
+    ``v = P2[1] [X; 1] / z`` with ``z`` the point's camera-rect depth (not the homogeneous
+    coordinate ``P2[2] [X; 1]``, which differs by ``P2[2, 3]``, 2.7 mm on KITTI); the box
+    spans the points with ``z > 0``, clipped to ``[0, W - 1] x [0, H - 1]`` of
+    ``image_hw = (H, W)``. For a box wholly in front of the camera this is the box of its
+    8 projected corners. ``valid`` is False for a box without a point in front of the
+    camera (its row is 0; the authors' code fails on it)."""
+    N = boxes_cam.shape[0]
+    b = boxes_cam.to(P2.dtype)
+    lin = torch.linspace(-0.5, 0.5, size, dtype=b.dtype, device=b.device)
+    gx, gy, gz = torch.meshgrid(lin, lin, lin, indexing="ij")
+    h, w, l = b[:, 3:4], b[:, 4:5], b[:, 5:6]
+    a = gx.reshape(1, -1) * l                                          # along the length
+    c = gz.reshape(1, -1) * w                                          # along the width
+    y = b[:, 1:2] + gy.reshape(1, -1) * h - 0.5 * h                    # bottom .. top
+    cos, sin = torch.cos(b[:, 6:7]), torch.sin(b[:, 6:7])
+    x = b[:, 0:1] + a * cos + c * sin
+    z = b[:, 2:3] - a * sin + c * cos
+    pts = torch.stack([x, y, z, torch.ones_like(x)], dim=-1)           # [N, S, 4]
+    uv = (pts @ P2[:2].t()) / torch.where(z > 0, z, torch.ones_like(z))[..., None]
+    front = z > 0
+    big = torch.finfo(uv.dtype).max
+    lo = torch.where(front[..., None], uv, torch.full_like(uv, big)).amin(dim=1)
+    hi = torch.where(front[..., None], uv, torch.full_like(uv, -big)).amax(dim=1)
+    valid = front.any(dim=1)
+    H, W = (float(v) for v in image_hw)
+    box = torch.cat([lo, hi], dim=1)
+    box = torch.stack([box[:, 0].clamp(0, W - 1), box[:, 1].clamp(0, H - 1),
+                       box[:, 2].clamp(0, W - 1), box[:, 3].clamp(0, H - 1)], dim=1)
+    return torch.where(valid[:, None], box, torch.zeros_like(box)).reshape(N, 4), valid
+
+
+@torch.no_grad()
 def atss_assign(anchors: Tensor, level_counts: Sequence[int], gt_boxes: Tensor,
                 gt_points: Tensor, topk: int = 9) -> Tensor:
     """Adaptive training sample selection (Zhang et al., CVPR 2020) for one image.
@@ -330,8 +374,10 @@ class Aux2DHead(nn.Module):
     def loss(self, out: dict[str, Any], batch: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
         """The 2D loss of a batch: ``(total, terms)``.
 
-        GT: ``gt_boxes_2d [B, N, 4]``, ``gt_classes [B, N]`` (1-based, 0 = padding) and,
-        for the 3D centres, ``gt_boxes_cam [B, N, 7]`` and ``P2 [B, 3, 4]``. With
+        GT: ``gt_classes [B, N]`` (1-based, 0 = padding), ``gt_boxes_cam [B, N, 7]``,
+        ``P2 [B, 3, 4]`` and ``input_shape [B, 2]`` (``targets: projected``; boxes without a
+        point in front of the camera are left out) or ``gt_boxes_2d [B, N, 4]``
+        (``targets: label``); ``gt_boxes_cam`` and ``P2`` also for the 3D centres. With
         ``n_b`` the positive anchors of frame b, ``P = mean_b max(n_b, 1)`` and
         ``Q = mean_b sum_{pos of b} c*`` (``c*`` the centerness target; ``Q = 1`` if
         below 1e-12), both averaged over the processes too (see ``sync_normalizer``),
@@ -358,7 +404,16 @@ class Aux2DHead(nn.Module):
         with torch.no_grad():
             for b in range(B):
                 valid = batch["gt_classes"][b] > 0
-                gt = batch["gt_boxes_2d"][b][valid].to(anchors)
+                if cfg.targets == "projected":
+                    gt, seen = projected_boxes_2d(batch["gt_boxes_cam"][b][valid].to(anchors),
+                                                  batch["P2"][b].to(anchors),
+                                                  batch["input_shape"][b].tolist())
+                    keep = valid.nonzero()[:, 0][seen.to(valid.device)]
+                    valid = torch.zeros_like(valid)
+                    valid[keep] = True
+                    gt = gt[seen]
+                else:
+                    gt = batch["gt_boxes_2d"][b][valid].to(anchors)
                 lab = batch["gt_classes"][b][valid].to(anchors.device) - 1
                 centre = (gt[:, :2] + gt[:, 2:]) * 0.5
                 points = (project_centres(batch["gt_boxes_cam"][b][valid].to(anchors),

@@ -54,7 +54,8 @@ class MonoNeRD(nn.Module):
 
     The 2D auxiliary head (optional, on when ``model.loss.aux_2d > 0``;
     :mod:`mononerd.models.aux2d`): ATSS 2D detection on the neck's context map, trained
-    on ``gt_boxes_2d`` (with ``gt_boxes_cam`` and ``P2`` for the projected 3D centres);
+    on the 2D boxes of the projected ``gt_boxes_cam`` (or on ``gt_boxes_2d``:
+    ``model.aux_2d.targets``; ``gt_boxes_cam`` and ``P2`` also for the 3D centres);
     its loss is the term ``aux_2d`` and eval adds ``"detections_2d"``: per frame
     ``boxes [N, 4]`` (x1, y1, x2, y2 in input-image pixels), ``scores``, ``labels``.
     """

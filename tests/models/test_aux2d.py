@@ -183,7 +183,7 @@ def test_loss_values_by_hand():
     """Zero deltas, zero logits for every class and centerness: the loss terms follow
     from the assignment (tested above) and the element-wise formulas."""
     cfg = Aux2DConfig(num_levels=1, anchor_scale=4.0, use_3d_center=False, cls_weight=1.0,
-                      bbox_weight=2.0, centerness_weight=1.0)
+                      bbox_weight=2.0, centerness_weight=1.0, targets="label")
     head = Aux2DHead(cfg, 2, 8, sync_normalizer=False)
     out = _fake_outputs(head, 1, (8, 12))
     batch = _gt_batch([[[10.0, 6.0, 30.0, 22.0]]], [[2]])
@@ -213,7 +213,8 @@ def test_loss_values_by_hand():
 
 
 def test_no_ground_truth_gives_a_background_loss():
-    head = Aux2DHead(Aux2DConfig(num_levels=1, anchor_scale=4.0), 1, 8, sync_normalizer=False)
+    head = Aux2DHead(Aux2DConfig(num_levels=1, anchor_scale=4.0, targets="label"), 1, 8,
+                     sync_normalizer=False)
     out = _fake_outputs(head, 1, (4, 4), value=-2.0)
     total, terms = head.loss(out, _gt_batch([[]], [[]]))
     assert terms["num_pos_2d"] == 0 and terms["bbox_2d"] == 0 and terms["centerness_2d"] == 0
@@ -224,7 +225,7 @@ def test_no_ground_truth_gives_a_background_loss():
 def test_batch_of_two_shares_the_normaliser():
     """Sums over frames over the mean positive count (the authors' multi-GPU
     normaliser): 2 B P_mean cls(B=2) = P_1 cls_1 + P_2 cls_2, for each term."""
-    cfg = Aux2DConfig(num_levels=2, anchor_scale=4.0, use_3d_center=False)
+    cfg = Aux2DConfig(num_levels=2, anchor_scale=4.0, use_3d_center=False, targets="label")
     torch.manual_seed(0)
     head = Aux2DHead(cfg, 2, 8, sync_normalizer=False).eval()
     context = torch.randn(2, 8, 10, 14)
@@ -250,7 +251,7 @@ def test_learns_boxes_on_fixed_features():
     torch.manual_seed(0)
     cfg = Aux2DConfig(branch=(32, 32), fpn_channels=32, num_levels=3, stacked_convs=1,
                       feat_channels=32, anchor_scale=4.0, use_3d_center=False,
-                      score_threshold=0.3)
+                      score_threshold=0.3, targets="label")
     head = Aux2DHead(cfg, 2, 16, sync_normalizer=False)
     context = torch.randn(1, 16, 16, 24)
     gts = [[8.0, 12.0, 40.0, 44.0], [56.0, 20.0, 84.0, 60.0]]
