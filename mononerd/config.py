@@ -82,6 +82,7 @@ class DataConfig:
     max_truncation: float = 0.98  # training boxes with truncation >= this are dropped
     fov_points: bool = True  # keep only the LiDAR points seen by the camera (the authors')
     cache: bool = False  # keep decoded training samples in memory (small datasets; no workers)
+    skip_empty: bool = True  # training re-draws frames without GT of data.classes (the authors')
     synthetic: Optional[SyntheticDataConfig] = None
 
 

@@ -171,7 +171,9 @@ def build_dataset(
     load_points: Optional[bool] = None,
 ):
     """The :class:`KittiDataset` of ``split`` with the config's preprocessing. For
-    training, boxes with truncation >= ``cfg.data.max_truncation`` are dropped."""
+    training, boxes with truncation >= ``cfg.data.max_truncation`` are dropped, then with
+    ``cfg.data.skip_empty`` frames left without GT are re-drawn
+    (:class:`mononerd.engine.empty_frames.RedrawEmpty`)."""
     from mononerd.data.kitti import KittiDataset
 
     root = Path(cfg.data.root)
@@ -191,6 +193,10 @@ def build_dataset(
         ds = _DropTruncated(ds, cfg.data.max_truncation)
         if cfg.data.cache:
             ds = _Cached(ds)
+        if cfg.data.skip_empty:
+            from mononerd.engine.empty_frames import RedrawEmpty
+
+            ds = RedrawEmpty(ds, cfg.train.seed, f"split {split!r} of {root}")
     return ds
 
 
