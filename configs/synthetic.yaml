@@ -37,6 +37,8 @@ model:
     y: [-20.0, 20.0]
     z: [-3.0, 1.0]
     voxel_size: 0.5
+  render:
+    background_depth: last_boundary   # as the demo was measured (the authors': far, the default)
   bev:
     channels: 32
   head:

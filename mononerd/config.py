@@ -146,10 +146,14 @@ class FieldsConfig:
 class RenderConfig:
     """Volume rendering. The own (left) view is always rendered when the fields are on;
     ``other_view``: also render the right camera (paper Fig. 5; needs
-    ``data.load_right``), supervised by the right image with weight ``loss.right_rgb``."""
+    ``data.load_right``), supervised by the right image with weight ``loss.right_rgb``.
+    ``background_depth``: the depth of the background (1 - sum of the weights) in the
+    rendered depth, ``far`` (``frustum.far``, the authors') or ``last_boundary`` (the
+    last plane boundary t_D, jittered in training by up to half a bin below ``far``)."""
 
     other_view: bool = False
     background_rgb: float = 1.0
+    background_depth: str = "far"
 
 
 @dataclass
@@ -361,6 +365,7 @@ _CHOICES = {
     ("model", "ops_backend"): ("auto", "torch", "cpp", "triton"),
     ("model", "kind"): ("mononerd", "lidar_teacher"),
     ("model", "aux_2d", "targets"): ("projected", "label"),
+    ("model", "render", "background_depth"): ("far", "last_boundary"),
     ("model", "frustum", "lifting"): ("qkv", "cat"),
 }
 

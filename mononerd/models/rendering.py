@@ -5,7 +5,10 @@ the pixel's ray norm :math:`r = \lVert K^{-1}[u, v, 1]^T\rVert`,
 :math:`\delta_k = (t_{k+1} - t_k) r`, :math:`T_k = \exp(-\sum_{j<k}\sigma_j\delta_j)`,
 :math:`w_k = T_k (1 - e^{-\sigma_k\delta_k})`; the rendered colour is
 :math:`\sum_k w_k c_k + (1 - \sum_k w_k)\,\mathrm{white}` and the rendered depth
-:math:`\sum_k w_k \tfrac{t_k + t_{k+1}}{2} + (1 - \sum_k w_k)\,t_D` (the far bound).
+:math:`\sum_k w_k \tfrac{t_k + t_{k+1}}{2} + (1 - \sum_k w_k)\,d_{bg}` with the background
+depth :math:`d_{bg}` = ``frustum.far`` (``render.background_depth: far``, the authors') or
+the last boundary :math:`t_D` (``last_boundary``: in training jittered up to half a bin
+below the far plane).
 Both are computed at feature resolution by :func:`mononerd.ops.volume_render` (the
 density from the SDF inside the fused op) and upsampled x4 bilinearly with
 align_corners=True to the input size, as the authors do.
@@ -53,12 +56,13 @@ def upsample(x: Tensor, stride: int) -> Tensor:
 
 def render_own_view(rgb: Tensor, sdf: Tensor, beta: Tensor, t: Tensor, proj: Tensor,
                     stride: int, background: float = 1.0,
-                    backend: str = "auto") -> tuple[Tensor, Tensor]:
+                    backend: str = "auto", bg_depth=None) -> tuple[Tensor, Tensor]:
     """rgb [B, 3, D, h, w], sdf [B, D, h, w], beta (0-dim), t [B, D + 1], proj (P2) [B, 3, 4]
-    -> rendered RGB [B, 3, h s, w s] and depth [B, h s, w s] at the input resolution."""
+    -> rendered RGB [B, 3, h s, w s] and depth [B, h s, w s] at the input resolution.
+    ``bg_depth``: the background depth (a number; None: the last boundary t[:, D])."""
     h, w = sdf.shape[-2:]
     out = volume_render(rgb, t, ray_norms(proj, h, w, stride).to(sdf.dtype), sdf=sdf,
-                        beta=beta, bg_value=background, backend=backend)
+                        beta=beta, bg_value=background, bg_depth=bg_depth, backend=backend)
     return upsample(out.values, stride), upsample(out.depth[:, None], stride)[:, 0]
 
 

@@ -120,8 +120,9 @@ class Representation(nn.Module):
         sdf, features = self.sdf_field(frustum)
         colour = self.rgb_field(features)
         beta = self.beta()
+        bg_depth = fr.far if cfg.render.background_depth == "far" else None
         out["rgb"], out["depth"] = render_own_view(colour, sdf, beta, t, P2, self.stride,
-                                                   cfg.render.background_rgb, backend)
+                                                   cfg.render.background_rgb, backend, bg_depth)
         density = sdf_to_density(sdf, beta)[:, None]                    # [B, 1, D, h, w]
         gate = density if cfg.voxel.density_gate else None
         out["volume"] = self.voxels(features, gate, P2, image_size, depth_range, backend)
