@@ -108,4 +108,5 @@ train:
   decay_epochs: [50]
   lr_decay: 0.1
   grad_clip: null            # configured at 10 by the authors but never applied
+  sync_bn: true              # under DDP: BatchNorm statistics over all processes (--sync_bn)
   seed: 666

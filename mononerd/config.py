@@ -326,7 +326,10 @@ class TrainConfig:
     ``lr / warmup_div`` to ``lr`` over ``warmup_epochs``, then ``lr`` times
     ``lr_decay`` after each epoch in ``decay_epochs``. ``batch_size`` is per process.
     ``grad_clip``: max gradient norm (None: no clipping, as the released runs; on the
-    synthetic demo clipping at 10 trained clearly worse, see the README)."""
+    synthetic demo clipping at 10 trained clearly worse, see the README).
+    ``sync_bn``: under DDP, BatchNorm statistics over the frames of all processes
+    (:mod:`mononerd.models.sync_batchnorm`, the authors' ``--sync_bn``); one process
+    trains with plain BatchNorm either way."""
 
     epochs: int = 60
     batch_size: int = 1
@@ -339,6 +342,7 @@ class TrainConfig:
     lr_decay: float = 0.1
     lr_clip: float = 1e-7
     grad_clip: Optional[float] = None
+    sync_bn: bool = True
     seed: int = 666
     workers: int = 2
     checkpoint_every: int = 1

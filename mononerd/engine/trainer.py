@@ -30,7 +30,8 @@ initial weights); ``cfg.train.batch_size`` is per process. N processes of
 batch B give the gradients of one process of batch N*B when the model's loss
 is a **mean over the samples of the batch** (DDP averages the ranks' gradients);
 a loss normalised by a batch-wide count (e.g. positives over the whole batch)
-or batch norm breaks this equality.
+breaks this equality; batch norm keeps it with ``train.sync_bn`` (the default:
+:func:`mononerd.models.sync_batchnorm.convert_sync_batchnorm` before the DDP wrap).
 """
 
 from __future__ import annotations
@@ -272,6 +273,10 @@ def train(
         if dist.enabled:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
+            if tc.sync_bn:
+                from mononerd.models.sync_batchnorm import convert_sync_batchnorm
+
+                convert_sync_batchnorm(model)  # same parameters and state-dict keys
             net = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None,
                       find_unused_parameters=True)  # fmt: skip
 
