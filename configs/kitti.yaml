@@ -25,7 +25,7 @@ model:
     spp_pools: [[64, 64], [32, 32], [16, 16], [8, 8]]
     upconv: [64, 32]
     out_channels: 32
-    pretrained: null          # path of a torchvision resnet34 state dict
+    pretrained: null          # torchvision (the authors': ImageNet resnet34) or a state-dict path
   frustum:
     num_planes: 72
     near: 2.0

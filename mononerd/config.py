@@ -97,8 +97,9 @@ class BackboneConfig:
     the 7x7 stride-2 stem. The neck concatenates the last three stages with
     ``len(spp_pools)`` SPP branches of ``spp_channels``, upsamples with the
     ``upconv`` widths to the input resolution and ends in ``out_channels``.
-    ``pretrained``: path of a torchvision ``resnet34`` state dict (tensors whose
-    shapes match are loaded).
+    ``pretrained``: path of a torchvision ``resnet34`` state dict, or ``torchvision``
+    for torchvision's ImageNet weights (the authors'; :mod:`mononerd.models.pretrained`);
+    tensors whose names and shapes match are loaded.
     """
 
     stem: int = 64

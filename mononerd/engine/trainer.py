@@ -241,6 +241,11 @@ def train(
             seed_everything(tc.seed)
             teacher = build_teacher(cfg, teacher_factory, dev)
         model = build_model(cfg, model_factory, tc.seed, teacher=teacher).to(dev)
+        if model_factory is None and not resume and dist.is_main:
+            from mononerd.models.pretrained import pretrained_warning
+
+            if msg := pretrained_warning(cfg):
+                print(f"warning: {msg}", file=sys.stderr)
         params = [p for p in model.parameters() if p.requires_grad]
         optimizer = torch.optim.AdamW(params, lr=tc.lr, betas=tuple(tc.betas),
                                       weight_decay=tc.weight_decay)  # fmt: skip

@@ -214,18 +214,25 @@ class ImageBackbone(nn.Module):
 def load_torchvision_resnet(resnet: ResNet, path: str) -> dict[str, list[str]]:
     """Load the tensors of a torchvision ``resnet34`` state-dict file whose names and
     shapes match ``resnet`` (with the authors' widths: the stem, layer1 and layer2).
+    ``path`` "torchvision": torchvision's ImageNet weights, through its weights API
+    (:func:`mononerd.models.pretrained.torchvision_resnet34_state`).
 
     Returns ``{"loaded": [...], "skipped": [...]}`` (names of ``resnet``'s tensors,
     skipped = absent from the file or of another shape). A file that does not hold
     such a state dict raises ValueError naming it.
     """
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"model.backbone.pretrained: {path} not found") from None
-    except Exception as exc:  # noqa: BLE001 - any unreadable file
-        raise ValueError(f"model.backbone.pretrained: {path} is not a torch state-dict file "
-                         f"({type(exc).__name__}: {exc})") from None
+    from mononerd.models.pretrained import TORCHVISION, torchvision_resnet34_state
+
+    if path == TORCHVISION:
+        state = torchvision_resnet34_state()
+    else:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"model.backbone.pretrained: {path} not found") from None
+        except Exception as exc:  # noqa: BLE001 - any unreadable file
+            raise ValueError(f"model.backbone.pretrained: {path} is not a torch state-dict "
+                             f"file ({type(exc).__name__}: {exc})") from None
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     if (not isinstance(state, dict) or "conv1.weight" not in state
