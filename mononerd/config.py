@@ -34,6 +34,7 @@ __all__ = [
     "FieldsConfig",
     "FrustumConfig",
     "HeadConfig",
+    "LidarTeacherConfig",
     "LossConfig",
     "ModelConfig",
     "RenderConfig",
@@ -84,6 +85,7 @@ class DataConfig:
     max_truncation: float = 0.98  # training boxes with truncation >= this are dropped
     fov_points: bool = True  # keep only the LiDAR points seen by the camera (the authors')
     cache: bool = False  # keep decoded training samples in memory (small datasets; no workers)
+    skip_empty: bool = True  # training re-draws frames without GT of data.classes (the authors')
     synthetic: Optional[SyntheticDataConfig] = None
 
 
@@ -98,8 +100,9 @@ class BackboneConfig:
     the 7x7 stride-2 stem. The neck concatenates the last three stages with
     ``len(spp_pools)`` SPP branches of ``spp_channels``, upsamples with the
     ``upconv`` widths to the input resolution and ends in ``out_channels``.
-    ``pretrained``: path of a torchvision ``resnet34`` state dict (tensors whose
-    shapes match are loaded).
+    ``pretrained``: path of a torchvision ``resnet34`` state dict, or ``torchvision``
+    for torchvision's ImageNet weights (the authors'; :mod:`mononerd.models.pretrained`);
+    tensors whose names and shapes match are loaded.
     """
 
     stem: int = 64
@@ -147,10 +150,14 @@ class FieldsConfig:
 class RenderConfig:
     """Volume rendering. The own (left) view is always rendered when the fields are on;
     ``other_view``: also render the right camera (paper Fig. 5; needs
-    ``data.load_right``), supervised by the right image with weight ``loss.right_rgb``."""
+    ``data.load_right``), supervised by the right image with weight ``loss.right_rgb``.
+    ``background_depth``: the depth of the background (1 - sum of the weights) in the
+    rendered depth, ``far`` (``frustum.far``, the authors') or ``last_boundary`` (the
+    last plane boundary t_D, jittered in training by up to half a bin below ``far``)."""
 
     other_view: bool = False
     background_rgb: float = 1.0
+    background_depth: str = "far"
 
 
 @dataclass
@@ -223,7 +230,9 @@ class Aux2DConfig:
     level around the projected 3D box centre when ``use_3d_center``); losses: sigmoid focal
     (``loss.focal_alpha`` / ``focal_gamma``) x ``cls_weight``, GIoU x ``bbox_weight``,
     centerness BCE x ``centerness_weight``; post-processing: ``nms_pre`` per level,
-    ``score_threshold``, class-wise NMS at ``nms_threshold``, ``max_per_image``."""
+    ``score_threshold``, class-wise NMS at ``nms_threshold``, ``max_per_image``.
+    ``targets``: the GT 2D boxes, ``projected`` (the 2D boxes of the projected 3D boxes,
+    the authors') or ``label`` (the label's 2D boxes)."""
 
     branch: tuple[int, int] = (128, 32)
     fpn_channels: int = 64
@@ -241,6 +250,7 @@ class Aux2DConfig:
     nms_threshold: float = 0.6
     nms_pre: int = 1000
     max_per_image: int = 100
+    targets: str = "projected"
 
 
 @dataclass
@@ -267,13 +277,34 @@ class LossConfig:
 
 
 @dataclass
+class LidarTeacherConfig:
+    """The built-in LiDAR teacher (``model.kind: lidar_teacher``,
+    :class:`mononerd.models.LidarTeacher`): the frame's LiDAR points averaged per voxel of
+    the student's grid (``point_features`` 3: x, y, z as LIGA's released teacher; 4 adds
+    the reflectance), then dense 3D conv stages (the stage widths ``widths``, each of
+    ``blocks`` 3x3x3 conv + BatchNorm3d (``norm_eps``, ``norm_momentum``) + ReLU, the first
+    with stride ``z_strides`` along the height; the product of ``z_strides`` must be
+    ``voxel.pool_z``) and a 1x1 conv to ``model.channels``: the student's ``volume``."""
+
+    point_features: int = 3
+    widths: tuple[int, ...] = (16, 16, 32, 64, 64)
+    blocks: tuple[int, ...] = (1, 1, 3, 3, 3)
+    z_strides: tuple[int, ...] = (1, 1, 2, 2, 1)
+    norm_eps: float = 1e-3
+    norm_momentum: float = 0.01
+
+
+@dataclass
 class ModelConfig:
     """The detector. ``channels``: the frustum / voxel feature width (32).
     ``ops_backend``: backend of every fused op (auto | torch | cpp | triton).
     ``channels_last``: run the voxel sampling on channels-last-3d features.
     ``recompute``: parts whose activations are recomputed in the backward instead of
-    kept (less memory, one more forward of them): any of ``"backbone"``."""
+    kept (less memory, one more forward of them): any of ``"backbone"``.
+    ``kind``: the model the engine builds, ``mononerd`` (:class:`mononerd.models.MonoNeRD`)
+    or ``lidar_teacher`` (:class:`mononerd.models.LidarTeacher`, of ``lidar_teacher``)."""
 
+    kind: str = "mononerd"
     channels: int = 32
     ops_backend: str = "auto"
     channels_last: bool = False
@@ -287,6 +318,7 @@ class ModelConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     aux_2d: Aux2DConfig = field(default_factory=Aux2DConfig)
+    lidar_teacher: LidarTeacherConfig = field(default_factory=LidarTeacherConfig)
 
 
 # --------------------------------------------------------------------------- training
@@ -298,7 +330,10 @@ class TrainConfig:
     ``lr / warmup_div`` to ``lr`` over ``warmup_epochs``, then ``lr`` times
     ``lr_decay`` after each epoch in ``decay_epochs``. ``batch_size`` is per process.
     ``grad_clip``: max gradient norm (None: no clipping, as the released runs; on the
-    synthetic demo clipping at 10 trained clearly worse, see the README)."""
+    synthetic demo clipping at 10 trained clearly worse, see the README).
+    ``sync_bn``: under DDP, BatchNorm statistics over the frames of all processes
+    (:mod:`mononerd.models.sync_batchnorm`, the authors' ``--sync_bn``); one process
+    trains with plain BatchNorm either way."""
 
     epochs: int = 60
     batch_size: int = 1
@@ -311,6 +346,7 @@ class TrainConfig:
     lr_decay: float = 0.1
     lr_clip: float = 1e-7
     grad_clip: Optional[float] = None
+    sync_bn: bool = True
     seed: int = 666
     workers: int = 2
     checkpoint_every: int = 1
@@ -335,6 +371,9 @@ class Config:
 RECOMPUTABLE = ("backbone",)  # model.recompute entries
 _CHOICES = {
     ("model", "ops_backend"): ("auto", "torch", "cpp", "triton"),
+    ("model", "kind"): ("mononerd", "lidar_teacher"),
+    ("model", "aux_2d", "targets"): ("projected", "label"),
+    ("model", "render", "background_depth"): ("far", "last_boundary"),
     ("model", "frustum", "lifting"): ("qkv", "cat"),
 }
 
@@ -495,6 +534,31 @@ def _validate(cfg: Config, file: str) -> None:
                          f"got {', '.join(map(repr, bad))}")
     if cfg.train.batch_size < 1:
         raise ValueError(f"{file}: train.batch_size must be >= 1")
+    if m.kind == "lidar_teacher":
+        _validate_lidar_teacher(m, file)
+
+
+def _validate_lidar_teacher(m: ModelConfig, file: str) -> None:
+    t = m.lidar_teacher
+    if not len(t.widths) == len(t.blocks) == len(t.z_strides) >= 1:
+        raise ValueError(f"{file}: model.lidar_teacher.widths, blocks and z_strides must have "
+                         f"the same length >= 1, got {len(t.widths)}, {len(t.blocks)}, "
+                         f"{len(t.z_strides)}")
+    if min(t.widths) < 1 or min(t.blocks) < 1 or min(t.z_strides) < 1:
+        raise ValueError(f"{file}: model.lidar_teacher.widths, blocks and z_strides must be >= 1")
+    prod = 1
+    for z in t.z_strides:
+        prod *= z
+    if prod != m.voxel.pool_z:
+        raise ValueError(f"{file}: the product of model.lidar_teacher.z_strides ({prod}) must be "
+                         f"model.voxel.pool_z ({m.voxel.pool_z}), so that the teacher's volume "
+                         f"has the student's height")
+    if t.point_features not in (3, 4):
+        raise ValueError(f"{file}: model.lidar_teacher.point_features must be 3 (x, y, z) or 4 "
+                         f"(with the reflectance), got {t.point_features}")
+    if m.loss.imitation or m.loss.aux_2d:
+        raise ValueError(f"{file}: model.kind lidar_teacher has no imitation or 2D head: "
+                         f"model.loss.imitation and model.loss.aux_2d must be 0")
 
 
 def load_config(path: Union[str, os.PathLike, None] = "kitti", **overrides: Any) -> Config:
@@ -529,13 +593,15 @@ def config_to_dict(cfg: Any) -> Any:
     return cfg
 
 
-def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+def config_diff(a: Any, b: Any, prefix: str = "", only_in_a: bool = True) -> list[str]:
     """The dotted keys (sorted) whose values differ between two :func:`config_to_dict`
-    dicts; a key present in one only counts as differing."""
+    dicts; a key present in one only counts as differing, except a key of ``a`` that
+    ``b`` lacks when ``only_in_a`` is False (``b`` predates that option)."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
-        for k in sorted(set(a) | set(b)):
-            out += config_diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        for k in sorted(set(a) | set(b) if only_in_a else set(b)):
+            out += config_diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k),
+                               only_in_a)  # fmt: skip
         return out
     return [] if a == b else [prefix]
 

@@ -42,7 +42,8 @@ initial weights); ``cfg.train.batch_size`` is per process. N processes of
 batch B give the gradients of one process of batch N*B when the model's loss
 is a **mean over the samples of the batch** (DDP averages the ranks' gradients);
 a loss normalised by a batch-wide count (e.g. positives over the whole batch)
-or batch norm breaks this equality.
+breaks this equality; batch norm keeps it with ``train.sync_bn`` (the default:
+:func:`mononerd.models.sync_batchnorm.convert_sync_batchnorm` before the DDP wrap).
 """
 
 from __future__ import annotations
@@ -98,6 +99,7 @@ from mononerd.engine.model import (
     input_minimum,
     resolve_device,
     seed_everything,
+    teacher_factory,
 )
 from mononerd.engine.schedule import LRSchedule
 from mononerd.eval.kitti import format_results
@@ -303,6 +305,8 @@ def train(
         run = _Run(cfg, run_dir, dist, dev, _loader_workers(cfg, workers, dist), progress)
         _setup_data(run, evaluate, max_steps)
         _setup_model(run, model_factory, teacher_factory)
+        if model_factory is None and not resume and dist.is_main:
+            _warn_pretrained(cfg)
         if resume:
             _resume(run)
         _wrap_ddp(run)
@@ -420,7 +424,9 @@ def _setup_model(run: _Run, model_factory, teacher_factory) -> None:
     if cfg.model.loss.imitation:
         if teacher_factory is None:
             raise ValueError("model.loss.imitation > 0 needs a LiDAR teacher: pass "
-                             "--teacher MODULE:NAME (a factory cfg -> nn.Module)")
+                             "--teacher-ckpt RUN/last.pt (a run of the built-in LiDAR teacher, "
+                             "e.g. configs/kitti_teacher.yaml) or --teacher MODULE:NAME (a "
+                             "factory cfg -> nn.Module)")
         seed_everything(tc.seed)
         teacher = build_teacher(cfg, teacher_factory, dev)
     run.model = build_model(cfg, model_factory, tc.seed, teacher=teacher).to(dev)
@@ -432,13 +438,25 @@ def _setup_model(run: _Run, model_factory, teacher_factory) -> None:
     seed_everything(tc.seed + run.dist.rank)
 
 
+def _warn_pretrained(cfg: Config) -> None:
+    """Say so when the authors' backbone starts without its ImageNet weights."""
+    from mononerd.models.pretrained import pretrained_warning
+
+    if msg := pretrained_warning(cfg):
+        print(f"warning: {msg}", file=sys.stderr)
+
+
 def _wrap_ddp(run: _Run) -> None:
     """``run.net``: the model, or its DDP wrapper under torchrun (it broadcasts rank 0's
-    weights)."""
+    weights); with ``train.sync_bn`` its batch norms synchronised first."""
     run.net = run.model
     if run.dist.enabled:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
+        if run.tc.sync_bn:
+            from mononerd.models.sync_batchnorm import convert_sync_batchnorm
+
+            convert_sync_batchnorm(run.model)  # same parameters and state-dict keys
         run.net = DDP(run.model, device_ids=[run.dev.index] if run.dev.type == "cuda" else None,
                       find_unused_parameters=True)  # fmt: skip
 
@@ -448,7 +466,12 @@ def _resume(run: _Run) -> None:
     last, dist = run.last, run.dist
     state = load_checkpoint(last, map_location="cpu")
     require(state, ["optimizer", "scheduler", "step", "rng", "config"], last, "resume")
-    diff = config_diff(config_to_dict(run.cfg), state["config"])
+    now, saved = config_to_dict(run.cfg), state["config"]
+    diff = config_diff(now, saved, only_in_a=False)
+    newer = sorted(set(config_diff(now, saved)) - set(diff))  # options newer than the file
+    if newer and dist.is_main:
+        print(f"resume: {last} predates the options {', '.join(newer)}; they take this "
+              "config's values", file=sys.stderr)  # fmt: skip
     model_diff = [k for k in diff if k.startswith("model.")]
     if model_diff:
         raise ValueError(f"{last}: the config's model differs from the checkpoint's "
@@ -657,6 +680,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--teacher", default=None, metavar="MODULE:NAME",
                         help="LiDAR teacher factory (cfg -> nn.Module with its weights "
                              "loaded) for feature imitation (model.loss.imitation > 0)")
+    parser.add_argument("--teacher-ckpt", default=None, metavar="CKPT",
+                        help="the built-in LiDAR teacher's checkpoint (RUN/last.pt of a "
+                             "model.kind: lidar_teacher run) for feature imitation")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")  # fmt: skip
 
 
@@ -678,7 +704,8 @@ def run_cli(args: argparse.Namespace) -> int:
         res = train(cfg, args.out, resume=args.resume, max_steps=args.max_steps,
                     device=args.device, workers=args.workers, model_factory=args.model,
                     progress=not args.quiet, evaluate=not args.no_eval,
-                    overwrite=args.overwrite, teacher_factory=args.teacher)  # fmt: skip
+                    overwrite=args.overwrite,
+                    teacher_factory=teacher_factory(args.teacher, args.teacher_ckpt))
     print(f"trained to step {res['step']} ({res['seconds']:.1f} s of training); "
           f"checkpoint {res['checkpoint']}")
     return 0

@@ -20,9 +20,11 @@
   reductions
 - :mod:`~mononerd.models.mononerd`: :class:`MonoNeRD`, the whole detector (eval: boxes,
   scores, labels; :func:`mononerd.data.kitti_lines` writes them as KITTI lines)
+- :mod:`~mononerd.models.teacher`: :class:`LidarTeacher`, the built-in LiDAR teacher
 """
 
 from mononerd.models.mononerd import MonoNeRD, count_parameters
 from mononerd.models.representation import Representation
+from mononerd.models.teacher import LidarTeacher
 
-__all__ = ["MonoNeRD", "Representation", "count_parameters"]
+__all__ = ["LidarTeacher", "MonoNeRD", "Representation", "count_parameters"]

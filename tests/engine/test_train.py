@@ -102,6 +102,27 @@ def test_identical_runs_and_mid_epoch_resume_are_bitwise_equal(tiny_cfg, tmp_pat
         train(cfg, tmp_path / "a", model_factory=stub, progress=False, evaluate=False)
 
 
+def test_resume_of_a_checkpoint_older_than_an_option(tiny_cfg, tmp_path, stub, capsys):
+    """A checkpoint written before an option existed resumes (the option takes the
+    config's value, and resume says so); a changed model option still refuses."""
+    cfg = tiny_cfg(epochs=2)
+    run = tmp_path / "r"
+    train(cfg, run, max_steps=3, model_factory=stub, progress=False, evaluate=False)
+    state = load_checkpoint(run / "last.pt")
+    del state["config"]["model"]["render"]["background_depth"]  # an option added later
+    save_checkpoint(state, run / "last.pt")
+    capsys.readouterr()
+    train(cfg, run, resume=True, model_factory=stub, progress=False, evaluate=False)
+    assert "predates the options model.render.background_depth" in capsys.readouterr().err
+    train(cfg, tmp_path / "ref", model_factory=stub, progress=False, evaluate=False)
+    assert _same(_weights(run / "last.pt"), _weights(tmp_path / "ref" / "last.pt"))
+    state = load_checkpoint(run / "last.pt")
+    state["config"]["model"]["render"]["background_depth"] = "last_boundary"
+    save_checkpoint(state, run / "last.pt")
+    with pytest.raises(ValueError, match="model differs.*background_depth"):
+        train(cfg, run, resume=True, model_factory=stub, progress=False, evaluate=False)
+
+
 def test_keep_checkpoints(tiny_cfg, tmp_path, stub):
     cfg = tiny_cfg(epochs=3, keep_checkpoints=2, checkpoint_every=1, batch_size=4)
     train(cfg, tmp_path / "r", model_factory=stub, progress=False, evaluate=False)
