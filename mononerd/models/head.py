@@ -239,6 +239,78 @@ def assign_targets(anchors: Tensor, gt_boxes: Tensor, gt_classes: Tensor,
     return {"labels": labels, "reg_targets": targets, "gt_boxes": matched, "gt_index": gt_index}
 
 
+# --------------------------------------------------------------------------- loss terms
+# The pieces of :meth:`AnchorHead.loss`, in its order. Each returns a sum over the batch's
+# anchors; the weight, the regression normaliser and the 1 / B are applied by the caller.
+
+
+def _normalisers(pos: Tensor, sync: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """``(num_pos, P, reg_norm)`` of the positive mask ``pos [B, A]`` (bool).
+
+    ``num_pos = mean_b |pos_b|`` (a float32 scalar); ``P = num_pos`` averaged over the
+    processes when ``sync`` and torch.distributed is initialised
+    (:func:`mononerd.models.layers.world_mean`), else ``num_pos``;
+    ``reg_norm = max(P, NORMALIZER_CLAMP)`` (10), the normaliser of the regression terms.
+    """
+    num_pos = pos.sum(1).float().mean()
+    P = world_mean(num_pos) if sync else num_pos
+    return num_pos, P, P.clamp(min=NORMALIZER_CLAMP)
+
+
+def _classification_sum(cls_logits: Tensor, labels: Tensor, P: Tensor, num_classes: int,
+                        alpha: float, gamma: float) -> Tensor:
+    """``sum_{b, a: labels >= 0} sum_k focal(cls_logits[b, a, k], y[b, a, k]) / (P + 10)``.
+
+    ``cls_logits [B, A, C]``; ``labels [B, A]`` (0 background, c + 1 class c, -1
+    ignored: weight 0); ``y`` the one-hot of the label without the background column
+    (all zeros for background), ``focal`` :func:`sigmoid_focal_loss` with ``alpha``,
+    ``gamma``; ``P`` the positive count (:func:`_normalisers`), its ``+ 10``
+    ``NORMALIZER_CLAMP``. The division is per anchor (the authors' ``cls_weights``).
+    """
+    one_hot = F.one_hot(labels.clamp(min=0), num_classes + 1)[..., 1:]
+    w = (labels >= 0).float() / (P + NORMALIZER_CLAMP)
+    fl = sigmoid_focal_loss(cls_logits, one_hot.float(), alpha, gamma)
+    return (fl * w[..., None]).sum()
+
+
+def _box_regression_sum(deltas: Tensor, targets: Tensor, code_weights: Sequence[float],
+                        beta: float) -> Tensor:
+    """``sum_{i, j} smooth_l1(cw_j (d'_ij - t'_ij), beta)`` over the positive anchors.
+
+    ``deltas [M, 7]`` the predicted codes, ``targets [M, 7]`` the assigned
+    :class:`ResidualCoder` codes; ``d'``, ``t'`` the same with the angle code replaced by
+    the sin-difference pair :func:`sin_difference` (``sin(a) cos(b)``, ``cos(a) sin(b)``);
+    ``cw [7]`` the code weights.
+    """
+    ds, ts = sin_difference(deltas, targets)
+    cw = ds.new_tensor(code_weights)
+    return smooth_l1((ds - ts) * cw, beta).sum()
+
+
+def _direction_sum(dir_logits: Tensor, headings: Tensor, dir_offset: float,
+                   num_bins: int) -> Tensor:
+    """``sum_i CE(dir_logits[i], bin(headings[i]))`` over the positive anchors.
+
+    ``dir_logits [M, num_bins]``; ``headings [M]`` the GT headings (anchor heading +
+    target angle code); ``bin`` :func:`direction_targets` (the bin of
+    ``limit_period(heading - dir_offset, 0, 2 pi)`` among ``num_bins`` equal ones).
+    """
+    bins = direction_targets(headings, dir_offset, num_bins)
+    return F.cross_entropy(dir_logits, bins, reduction="sum")
+
+
+def _iou_sum(deltas: Tensor, anchors: Tensor, gt_boxes: Tensor) -> Tensor:
+    """``sum_i (1 - iou_3d(decode(deltas[i], anchors[i]), gt_boxes[i]))`` over the
+    positive anchors: ``deltas [M, 7]`` codes, ``anchors [M, 7]``, ``gt_boxes [M, 7]``
+    the matched GT (pseudo-LiDAR); ``iou_3d`` the rotated 3D IoU
+    (:func:`mononerd.ops.iou_3d`, aligned pairs), ``decode`` :meth:`ResidualCoder.decode`.
+    """
+    from mononerd.ops import iou_3d
+
+    iou = iou_3d(ResidualCoder.decode(deltas, anchors), gt_boxes, aligned=True)
+    return (1.0 - iou).sum()
+
+
 # --------------------------------------------------------------------------- the head
 
 
@@ -371,20 +443,21 @@ class AnchorHead(nn.Module):
         authors' ``mask_points_and_boxes_outside_range``), then targets are assigned.
 
         With ``P`` the mean over the batch of the number of positive anchors (averaged
-        over the processes too, see ``sync_normalizer``), ``B`` the batch size and the
-        sums over the batch's anchors::
+        over the processes too, see ``sync_normalizer``; :func:`_normalisers`), ``B`` the
+        batch size and the sums over the batch's anchors::
 
             cls = w_cls * sum_{labels >= 0} sum_k focal(cls_logit, one_hot) / (P + 10) / B
             loc = w_loc * sum_{pos} sum_j smooth_l1(cw_j (d'_j - t'_j)) / max(P, 10) / B
             dir = w_dir * sum_{pos} CE(dir_logits, bin(heading_gt)) / max(P, 10) / B
             iou = w_iou * sum_{pos} (1 - iou_3d(decode(d), gt)) / max(P, 10) / B
 
-        ``d'``, ``t'``: box codes with the sin-difference angle; ``bin``:
-        :func:`direction_targets` with ``dir_offset`` (the GT heading is
-        ``anchor + target code``, as the authors). This is the authors' loss for B = 1;
-        for B > 1 it is what their 4-GPU x 1-frame training optimises with B GPUs (a
-        shared normaliser), not the mean of B single-frame losses: with ``S_b`` the
-        un-normalised sum of frame b, ``cls = w (S_1 + ... + S_B) / (P + 10) / B``.
+        (the sums: :func:`_classification_sum`, :func:`_box_regression_sum`,
+        :func:`_direction_sum`, :func:`_iou_sum`). ``d'``, ``t'``: box codes with the
+        sin-difference angle; ``bin``: :func:`direction_targets` with ``dir_offset`` (the
+        GT heading is ``anchor + target code``, as the authors). This is the authors'
+        loss for B = 1; for B > 1 it is what their 4-GPU x 1-frame training optimises
+        with B GPUs (a shared normaliser), not the mean of B single-frame losses: with
+        ``S_b`` the un-normalised sum of frame b, ``cls = w (S_1 + ... + S_B) / (P + 10) / B``.
 
         ``terms``: ``cls``, ``loc``, ``dir``, ``iou`` already weighted (``total`` is their
         sum; a term with weight 0 is not computed and reported as 0), detached, plus
@@ -401,41 +474,25 @@ class AnchorHead(nn.Module):
             t = self.assign(gt_boxes_lidar, gt_classes)
         labels = t["labels"]
         pos = labels > 0
-        num_pos = pos.sum(1).float().mean()
-        P = world_mean(num_pos) if self.sync_normalizer else num_pos
-        reg_norm = P.clamp(min=NORMALIZER_CLAMP)
+        num_pos, P, reg_norm = _normalisers(pos, self.sync_normalizer)
         zero = cls_logits.sum() * 0.0
-        terms = {}
+        terms = {"cls": zero, "loc": zero, "dir": zero}
 
         if lw["cls"]:
-            one_hot = F.one_hot(labels.clamp(min=0), self.num_classes + 1)[..., 1:]
-            w = (labels >= 0).float() / (P + NORMALIZER_CLAMP)
-            fl = sigmoid_focal_loss(cls_logits, one_hot.float(), self.focal_alpha, self.focal_gamma)
-            terms["cls"] = lw["cls"] * (fl * w[..., None]).sum() / B
-        else:
-            terms["cls"] = zero
-
+            fl = _classification_sum(cls_logits, labels, P, self.num_classes,
+                                     self.focal_alpha, self.focal_gamma)
+            terms["cls"] = lw["cls"] * fl / B
         anchors = self.anchors.unsqueeze(0).expand(B, -1, -1)[pos]
         d, tg = deltas[pos], t["reg_targets"][pos]
         if lw["loc"]:
-            ds, ts = sin_difference(d, tg)
-            cw = ds.new_tensor(self.code_weights)
-            sl1 = smooth_l1((ds - ts) * cw, self.smooth_l1_beta)
-            terms["loc"] = lw["loc"] * sl1.sum() / reg_norm / B
-        else:
-            terms["loc"] = zero
+            sl1 = _box_regression_sum(d, tg, self.code_weights, self.smooth_l1_beta)
+            terms["loc"] = lw["loc"] * sl1 / reg_norm / B
         if lw["dir"]:
-            bins = direction_targets(tg[:, 6] + anchors[:, 6], self.cfg.dir_offset,
-                                     self.cfg.num_dir_bins)
-            ce = F.cross_entropy(dir_logits[pos], bins, reduction="sum")
+            ce = _direction_sum(dir_logits[pos], tg[:, 6] + anchors[:, 6], self.cfg.dir_offset,
+                                self.cfg.num_dir_bins)
             terms["dir"] = lw["dir"] * ce / reg_norm / B
-        else:
-            terms["dir"] = zero
         if lw["iou"] and d.shape[0] > 0:
-            from mononerd.ops import iou_3d
-
-            iou = iou_3d(ResidualCoder.decode(d, anchors), t["gt_boxes"][pos], aligned=True)
-            terms["iou"] = lw["iou"] * (1.0 - iou).sum() / reg_norm / B
+            terms["iou"] = lw["iou"] * _iou_sum(d, anchors, t["gt_boxes"][pos]) / reg_norm / B
         else:
             terms["iou"] = zero + deltas.sum() * 0.0
         total = terms["cls"] + terms["loc"] + terms["dir"] + terms["iou"]
