@@ -4,6 +4,8 @@ writer of ``eval`` and ``infer``; NumPy only, so it runs without torch).
 :func:`kitti_lines` drops boxes that are entirely behind the camera or outside the
 image, and bounds partly visible boxes by clipping the box at a near plane (the authors
 sample a 7^3 grid on the box and keep the points in front of the camera).
+:func:`kitti_detections` also returns the values the lines round, unrounded (the Waymo
+evaluation, :mod:`mononerd.engine.waymo_eval`, scores those).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from mononerd.geometry import (
     ry_to_alpha,
 )
 
-__all__ = ["BOX_EDGES", "NEAR_PLANE", "kitti_lines"]
+__all__ = ["BOX_EDGES", "NEAR_PLANE", "kitti_detections", "kitti_lines"]
 
 # near plane (metres along the camera axis) at which boxes are cut for their 2D box
 NEAR_PLANE = 0.01
@@ -79,6 +81,20 @@ def kitti_lines(boxes_lidar, scores, labels, class_names: Sequence[str],
     behind that plane, or whose 2D box is empty after clipping (entirely outside the
     image), are dropped. Truncation and occlusion are written as -1.
     """
+    return kitti_detections(boxes_lidar, scores, labels, class_names, camera)[0]
+
+
+def kitti_detections(boxes_lidar, scores, labels, class_names: Sequence[str],
+                     camera: Camera) -> tuple[list[str], dict[str, np.ndarray]]:
+    """:func:`kitti_lines` and the same detections unrounded: ``(lines, exact)``.
+
+    ``exact`` holds, for the M detections that have a line (in the lines' order), the
+    values the lines round to two decimals (four for the score), in float64 and in the
+    annotation layout of :mod:`mononerd.data.kitti_format`: ``location [M, 3]`` (bottom
+    centre, camera-rect), ``dimensions [M, 3]`` (h, w, l), ``rotation_y [M]``,
+    ``score [M]``; the camera box is :func:`mononerd.geometry.boxes_lidar_to_cam` of
+    the float64 ``boxes_lidar``.
+    """
     boxes = _np64(boxes_lidar).reshape(-1, 7)
     scores = _np64(scores).reshape(-1)
     labels = _np64(labels).reshape(-1).astype(np.int64)
@@ -88,7 +104,7 @@ def kitti_lines(boxes_lidar, scores, labels, class_names: Sequence[str],
     cam = boxes_lidar_to_cam(boxes)
     box2d, ok = boxes_to_2d(P, cam, (H, W))
     corners = box_corners_cam(cam)
-    lines = []
+    lines, kept = [], []
     for i in range(len(cam)):
         bb = box2d[i]
         w = np.concatenate([corners[i], np.ones((8, 1))], axis=1) @ P[2]
@@ -107,4 +123,8 @@ def kitti_lines(boxes_lidar, scores, labels, class_names: Sequence[str],
         lines.append(format_label_line(
             class_names[labels[i]], -1.0, -1, alpha, bb, (h, wd, ln), (x, y, z), float(ry),
             float(scores[i])))
-    return lines
+        kept.append(i)
+    keep = np.asarray(kept, dtype=np.int64)
+    exact = {"location": cam[keep, 0:3], "dimensions": cam[keep, 3:6],
+             "rotation_y": cam[keep, 6], "score": scores[keep]}
+    return lines, exact

@@ -35,7 +35,7 @@ from mononerd.cli import reports_errors
 from mononerd.config import Config, config_diff, config_to_dict, load_config
 from mononerd.data.kitti import collate_kitti, frame_dir
 from mononerd.data.kitti_format import parse_label_lines
-from mononerd.data.kitti_output import kitti_lines
+from mononerd.data.kitti_output import kitti_detections
 from mononerd.engine.datasets import build_dataset, prepare_data, to_device
 from mononerd.engine.model import (
     check_input_size,
@@ -90,7 +90,7 @@ def evaluate_model(
     t0 = time.perf_counter()
     depth = _DepthError(cfg.model.frustum.near, cfg.model.frustum.far)
     bar = tqdm(loader, desc=f"eval {split}", unit="batch", disable=not progress, leave=False)
-    ids, dt_annos = _predict(model, bar, device, cfg.data.classes, det_dir, depth)
+    ids, dt_annos, exact = _predict(model, bar, device, cfg.data.classes, det_dir, depth)
     result = {
         "kitti": _score(cfg, split, ids, dt_annos),
         "depth_mae": depth.mae,
@@ -101,7 +101,7 @@ def evaluate_model(
     }
     from mononerd.engine.waymo_eval import waymo_result  # None unless a converted Waymo root
 
-    waymo = waymo_result(cfg, ids, dt_annos, out_dir) if split != "test" else None
+    waymo = waymo_result(cfg, ids, dt_annos, out_dir, exact) if split != "test" else None
     if waymo is not None:
         result["waymo"] = waymo
     if out_dir is not None:
@@ -132,13 +132,16 @@ class _DepthError:
 
 
 def _predict(model: torch.nn.Module, batches, device, classes: Sequence[str],
-             det_dir: Optional[Path], depth: _DepthError) -> tuple[list[str], list[dict]]:
-    """The model's detections of each frame (ids, annotations; label ``k`` is
-    ``classes[k - 1]``), written to
-    ``det_dir/<id>.txt``; the depth error accumulated. RNG states and the train/eval
-    mode are restored."""
+             det_dir: Optional[Path], depth: _DepthError
+             ) -> tuple[list[str], list[dict], list[dict]]:
+    """The model's detections of each frame: ids, annotations (the parsed KITTI lines;
+    label ``k`` is ``classes[k - 1]``), written to ``det_dir/<id>.txt``, and the same
+    detections unrounded (float64 camera boxes and scores,
+    :func:`mononerd.data.kitti_output.kitti_detections`); the depth error accumulated.
+    RNG states and the train/eval mode are restored."""
     ids: list[str] = []
     dt_annos: list[dict] = []
+    exact: list[dict] = []
     was_training = model.training
     np_state, py_state = np.random.get_state(), random.getstate()
     devices = [torch.device(device).index or 0] if str(device).startswith("cuda") else []
@@ -151,10 +154,12 @@ def _predict(model: torch.nn.Module, batches, device, classes: Sequence[str],
                 out = model(to_device(batch, device))
                 for i, fid in enumerate(batch["frame_id"]):
                     det = out["detections"][i]
-                    lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"],
-                                        classes, batch["camera"][i])
+                    lines, unrounded = kitti_detections(det["boxes_lidar"], det["scores"],
+                                                        det["labels"], classes,
+                                                        batch["camera"][i])  # fmt: skip
                     ids.append(fid)
                     dt_annos.append(parse_label_lines(lines, f"<detections of {fid}>"))
+                    exact.append(unrounded)
                     if det_dir is not None:
                         atomic_write(det_dir / f"{fid}.txt", "".join(ln + "\n" for ln in lines),
                                      fsync=False)  # fmt: skip
@@ -164,7 +169,7 @@ def _predict(model: torch.nn.Module, batches, device, classes: Sequence[str],
             model.train(was_training)
             np.random.set_state(np_state)
             random.setstate(py_state)
-    return ids, dt_annos
+    return ids, dt_annos, exact
 
 
 def _score(cfg: Config, split: str, ids: list[str], dt_annos: list[dict]) -> Optional[dict]:

@@ -5,10 +5,11 @@ import pytest
 import torch
 
 from mononerd.data.kitti_format import parse_label_lines
-from mononerd.data.kitti_output import kitti_lines
+from mononerd.data.kitti_output import kitti_detections, kitti_lines
 from mononerd.geometry import (
     Camera,
     boxes_cam_to_lidar,
+    boxes_lidar_to_cam,
     boxes_to_2d,
     crop_projection,
     ry_to_alpha,
@@ -88,3 +89,30 @@ def test_kitti_lines_drops_invisible_and_clips_partial():
 
 def test_kitti_lines_of_no_detections():
     assert kitti_lines(np.zeros((0, 7)), [], [], ("Car",), _camera(P2)) == []
+
+
+def test_kitti_detections_are_the_lines_unrounded():
+    """The unrounded values are the kept boxes' float64 camera boxes (row for row with
+    the lines; the dropped boxes left out), and the lines round them."""
+    cam = np.array([[0.0, 1.6, -10.0, 1.5, 1.6, 3.9, 0.0],         # behind the camera
+                    [2.0, 1.6, 0.5, 1.5, 1.6, 3.9, 0.0],           # partly behind
+                    [-60.0, 1.6, 5.0, 1.5, 1.6, 3.9, 0.0],         # outside the image
+                    [1.2345, 1.6789, 10.4321, 0.987, 0.6543, 0.8123, 0.3333]])
+    lidar = torch.tensor(boxes_cam_to_lidar(cam), dtype=torch.float32)
+    scores = torch.tensor([0.1, 0.23456, 0.3, 0.87654])
+    lines, exact = kitti_detections(lidar, scores, np.zeros(4), ("Car",), _camera(P2))
+    assert lines == kitti_lines(lidar, scores, np.zeros(4), ("Car",), _camera(P2))
+    assert len(lines) == 2
+    want = boxes_lidar_to_cam(lidar.double().numpy())[[1, 3]]
+    np.testing.assert_array_equal(exact["location"], want[:, :3])
+    np.testing.assert_array_equal(exact["dimensions"], want[:, 3:6])
+    np.testing.assert_array_equal(exact["rotation_y"], want[:, 6])
+    np.testing.assert_array_equal(exact["score"], scores.double().numpy()[[1, 3]])
+    assert exact["location"].dtype == np.float64
+    anno = _parse(lines)
+    for k in ("location", "dimensions", "rotation_y"):
+        np.testing.assert_array_equal(anno[k], np.round(exact[k], 2) + 0.0)
+        assert np.abs(anno[k] - exact[k]).max() > 1e-3  # the lines are rounded, these not
+    np.testing.assert_array_equal(anno["score"], np.round(exact["score"], 4))
+    empty = kitti_detections(np.zeros((0, 7)), [], [], ("Car",), _camera(P2))[1]
+    assert all(v.shape[0] == 0 for v in empty.values())

@@ -8,7 +8,9 @@ from __future__ import annotations
 import gzip
 import json
 
+import numpy as np
 import pytest
+import torch
 from conftest import write_config
 
 from mononerd.cli import main
@@ -124,3 +126,87 @@ def test_real_model_trains_on_converted_waymo(waymo_root, tmp_path):
     assert set(waymo) == {"Vehicle", "Pedestrian", "Cyclist"}
     cell = waymo["Vehicle"]["iou_0.7"]["LEVEL_1"]["ALL"]
     assert 0.0 <= cell["APH"] <= cell["AP"] <= 1.0
+
+
+def test_detection_frames_checks_the_unrounded_detections(waymo_root):
+    from mononerd.data.kitti_format import read_label_file
+    from mononerd.engine.waymo_eval import detection_frames
+
+    ids = (waymo_root / "ImageSets" / "val.txt").read_text().split()[:1]
+    anno = read_label_file(waymo_root / "training" / "label_2" / f"{ids[0]}.txt")
+    anno["score"] = anno["score"] * 0 + 0.9
+    with pytest.raises(ValueError, match="1 frames"):
+        detection_frames(waymo_root, ids, [anno], exact=[])
+    short = {k: anno[k][:-1] for k in ("location", "dimensions", "rotation_y", "score")}
+    with pytest.raises(ValueError, match=f"frame {ids[0]}: .* unrounded detections"):
+        detection_frames(waymo_root, ids, [anno], exact=[short])
+
+
+class _SidecarDetector(torch.nn.Module):
+    """Detects each frame's sidecar objects exactly: the vehicle boxes taken to the
+    camera with the frame's ``Tr_velo_to_cam``, as float32 pseudo-LiDAR boxes."""
+
+    def __init__(self, root, classes):
+        from mononerd.data.kitti import frame_file
+        from mononerd.data.kitti_format import read_calib
+        from mononerd.data.waymo import WAYMO_NAMES, read_sidecar, vehicle_boxes_to_camera
+        from mononerd.geometry import boxes_cam_to_lidar
+
+        super().__init__()
+        label = {WAYMO_NAMES[c]: k for k, c in enumerate(classes)}
+        self.dets = {}
+        for fid in (root / "ImageSets" / "val.txt").read_text().split():
+            objs = read_sidecar(root, fid)["objects"]
+            T = read_calib(frame_file(root, "val", "calib", fid)).velo_to_rect()
+            cam = vehicle_boxes_to_camera(np.array([o["box"] for o in objs]), T)
+            self.dets[fid] = {
+                "boxes_lidar": torch.from_numpy(boxes_cam_to_lidar(cam).astype(np.float32)),
+                "scores": torch.linspace(0.9, 0.5, len(objs)),
+                "labels": torch.tensor([label[o["type"]] for o in objs])}
+
+    def forward(self, batch):
+        return {"detections": [self.dets[fid] for fid in batch["frame_id"]]}
+
+
+def test_eval_scores_the_unrounded_boxes(waymo_root, tmp_path):
+    """``mononerd eval``'s Waymo frames hold the model's boxes in the vehicle frame to
+    float32 rounding, not the two decimals of the KITTI detection files (up to 5 mm and
+    5 mrad off); boxes equal to the GT then score AP 1 at every threshold."""
+    from mononerd.config import load_config
+    from mononerd.data.kitti import frame_file
+    from mononerd.data.kitti_format import read_calib
+    from mononerd.data.waymo import camera_boxes_to_vehicle, read_sidecar
+    from mononerd.engine.evaluate import evaluate_model
+    from mononerd.geometry import boxes_lidar_to_cam
+
+    cfg = load_config(write_config(tmp_path / "cfg.yaml", waymo_root, synthetic=False))
+    model = _SidecarDetector(waymo_root, cfg.data.classes)
+    res = evaluate_model(model, cfg, "val", tmp_path / "ev")
+    with gzip.open(tmp_path / "ev" / "waymo_frames.json.gz", "rt") as f:
+        frames = json.load(f)["frames"]
+    n = 0
+    for fr in frames:
+        fid = fr["frame_id"]
+        gt = np.array([o["box"] for o in read_sidecar(waymo_root, fid)["objects"]])
+        pred = np.array(fr["pred_boxes"])
+        assert pred.shape == gt.shape and fr["pred_classes"] == fr["gt_classes"]
+        # the float32 model boxes, converted in float64: exactly these numbers
+        det = model.dets[fid]
+        T = read_calib(frame_file(waymo_root, "val", "calib", fid)).velo_to_rect()
+        want = camera_boxes_to_vehicle(boxes_lidar_to_cam(det["boxes_lidar"].double().numpy()), T)
+        np.testing.assert_array_equal(pred, want)
+        np.testing.assert_array_equal(fr["pred_scores"], det["scores"].double().numpy())
+        # and the GT to float32 rounding (the KITTI lines are up to 5e-3 off)
+        np.testing.assert_allclose(pred[:, :6], gt[:, :6], rtol=0, atol=1e-4)
+        # (the heading's round trip through a camera that is not level is not exact:
+        # ry keeps only the length axis' direction in the camera's x-z plane, ~1e-4 here)
+        dh = np.angle(np.exp(1j * (pred[:, 6] - gt[:, 6])))
+        np.testing.assert_allclose(dh, 0.0, rtol=0, atol=3e-4)
+        n += len(gt)
+    assert n > 5
+    waymo = res["waymo"]
+    for name, cells in waymo.items():
+        if any(name in fr.get("gt_classes", []) for fr in frames):
+            for iou, table in cells.items():
+                assert table["LEVEL_2"]["ALL"]["AP"] == pytest.approx(1.0, abs=1e-6), (name, iou)
+                assert table["LEVEL_2"]["ALL"]["APH"] == pytest.approx(1.0, abs=1e-4), (name, iou)
