@@ -74,6 +74,23 @@ class StubModel(nn.Module):
         return {"detections": dets, "depth": depth, "rgb": rgb, "bev_density": bev}
 
 
+def interrupting(at: int) -> type:
+    """A :class:`StubModel` class whose ``at``-th training forward raises
+    KeyboardInterrupt (a Ctrl-C in the middle of a run); a new class, so a new count."""
+
+    class Interrupted(StubModel):
+        calls = 0
+
+        def forward(self, batch):
+            if self.training:
+                Interrupted.calls += 1
+                if Interrupted.calls == at:
+                    raise KeyboardInterrupt
+            return super().forward(batch)
+
+    return Interrupted
+
+
 class StandInTeacher(nn.Module):
     """A LiDAR-teacher stand-in for feature imitation: fixed random features of the
     student's BEV and volume shapes (see :class:`mononerd.models.MonoNeRD`)."""

@@ -32,20 +32,26 @@ def _log(run):
     return [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
 
 
-def test_two_gloo_processes_equal_one_process(synth_root, tmp_path, stub):
-    steps = 2
-    one = write_config(tmp_path / "one.yaml", synth_root, batch_size=2, epochs=1)
-    two = write_config(tmp_path / "two.yaml", synth_root, batch_size=1, epochs=1)
+def torchrun_train(config: Path, out: Path, steps: int, model: str) -> None:
+    """``mononerd train CONFIG`` in two gloo processes (torchrun, CPU) for ``steps`` steps
+    with the model factory ``model`` (a module of this folder)."""
     env = dict(os.environ, OMP_NUM_THREADS="1",
                PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parents[1]),
                                            os.environ.get("PYTHONPATH", "")]))  # fmt: skip
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1",
            "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), "-m", "mononerd", "train", str(two),
-           "--out", str(tmp_path / "ddp"), "--max-steps", str(steps), "--device", "cpu",
-           "--workers", "0", "--no-eval", "--quiet", "--model", "stub_model:StubModel"]  # fmt: skip
+           "--master_port", str(_free_port()), "-m", "mononerd", "train", str(config),
+           "--out", str(out), "--max-steps", str(steps), "--device", "cpu",
+           "--workers", "0", "--no-eval", "--quiet", "--model", model]  # fmt: skip
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_two_gloo_processes_equal_one_process(synth_root, tmp_path, stub):
+    steps = 2
+    one = write_config(tmp_path / "one.yaml", synth_root, batch_size=2, epochs=1)
+    two = write_config(tmp_path / "two.yaml", synth_root, batch_size=1, epochs=1)
+    torchrun_train(two, tmp_path / "ddp", steps, "stub_model:StubModel")
     from mononerd.config import load_config
 
     train(load_config(one), tmp_path / "single", max_steps=steps, model_factory=stub,

@@ -4,20 +4,13 @@ running statistics after two steps, logged loss and gradient norm)."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import torch
 from conftest import write_config
-from test_ddp import _free_port, _log
+from test_ddp import _log, torchrun_train
 
 from mononerd.config import load_config
 from mononerd.engine.checkpoint import load_checkpoint
 from mononerd.engine.trainer import train
-
-HERE = Path(__file__).resolve().parent
 
 
 def test_sync_bn_two_gloo_processes_equal_one_process(synth_root, tmp_path):
@@ -26,17 +19,7 @@ def test_sync_bn_two_gloo_processes_equal_one_process(synth_root, tmp_path):
     steps = 2
     one = write_config(tmp_path / "one.yaml", synth_root, batch_size=2, epochs=1)
     two = write_config(tmp_path / "two.yaml", synth_root, batch_size=1, epochs=1, sync_bn=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1",
-               PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parents[1]),
-                                           os.environ.get("PYTHONPATH", "")]))  # fmt: skip
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1",
-           "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), "-m", "mononerd", "train", str(two),
-           "--out", str(tmp_path / "ddp"), "--max-steps", str(steps), "--device", "cpu",
-           "--workers", "0", "--no-eval", "--quiet",
-           "--model", "bn_stub_model:BNStubModel"]  # fmt: skip
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    torchrun_train(two, tmp_path / "ddp", steps, "bn_stub_model:BNStubModel")
     train(load_config(one), tmp_path / "single", max_steps=steps, model_factory=BNStubModel,
           progress=False, evaluate=False)  # fmt: skip
     a = load_checkpoint(tmp_path / "ddp" / "last.pt")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import write_config
 
 from mononerd.engine.empty_frames import RedrawEmpty
 
@@ -40,8 +41,6 @@ def test_a_split_without_ground_truth_is_an_error():
 
 
 def test_build_dataset_switch(synth_root, tmp_path):
-    from conftest import write_config
-
     from mononerd.config import load_config
     from mononerd.engine.datasets import build_dataset
 

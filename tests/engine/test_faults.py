@@ -146,17 +146,7 @@ def test_a_second_interrupt_during_the_save_keeps_the_old_checkpoint(tiny_cfg, t
 
     from mononerd.engine import trainer as ck  # the trainer's save_checkpoint
 
-    class Interrupted(stub_model.StubModel):
-        calls = 0
-
-        def forward(self, batch):
-            if self.training:
-                Interrupted.calls += 1
-                if Interrupted.calls == 4:
-                    raise KeyboardInterrupt
-            return super().forward(batch)
-
-    monkeypatch.setattr(stub_model, "Interrupted", Interrupted, raising=False)
+    monkeypatch.setattr(stub_model, "Interrupted", stub_model.interrupting(4), raising=False)
     real_save, saves = ck.save_checkpoint, []
 
     def save(state, path):
@@ -176,7 +166,7 @@ def test_a_second_interrupt_during_the_save_keeps_the_old_checkpoint(tiny_cfg, t
     assert "saved" not in err
     assert load_checkpoint(run / "last.pt")["step"] == 2
     # one Ctrl-C: saved at the current step
-    Interrupted.calls = 0
+    stub_model.Interrupted.calls = 0
     monkeypatch.setattr(ck, "save_checkpoint", real_save)
     rc = main(["train", cfg.source, "--model", "stub_model:Interrupted", "--out",
                str(tmp_path / "r2"), "--no-eval", "--quiet"])  # fmt: skip

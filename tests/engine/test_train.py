@@ -131,16 +131,9 @@ def test_keep_checkpoints(tiny_cfg, tmp_path, stub):
 
 
 def test_ctrl_c_saves_last_and_resume_continues(tiny_cfg, tmp_path, stub):
-    class Interrupted(stub):
-        calls = 0
+    from stub_model import interrupting
 
-        def forward(self, batch):
-            if self.training:
-                Interrupted.calls += 1
-                if Interrupted.calls == 4:
-                    raise KeyboardInterrupt
-            return super().forward(batch)
-
+    Interrupted = interrupting(4)
     cfg = tiny_cfg(epochs=2)
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "r", model_factory=Interrupted, progress=False, evaluate=False)
