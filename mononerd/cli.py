@@ -37,10 +37,10 @@ def run_cli(args: argparse.Namespace) -> int:  # the `info` command
         import torch
 
         from mononerd.config import load_config
-        from mononerd.models import MonoNeRD, count_parameters
+        from mononerd.engine.model import build_model, count_model_parameters
 
         with torch.device("meta"):  # shapes only: no memory, no init time
-            info = count_parameters(MonoNeRD(load_config(args.params)))
+            info = count_model_parameters(build_model(load_config(args.params)))
     else:
         from mononerd.ops import backends
 

@@ -23,7 +23,8 @@ import torch
 from mononerd.config import Config
 
 __all__ = ["MODEL_KINDS", "ModelFactory", "build_model", "build_teacher", "checkpoint_teacher",
-           "resolve_model_factory", "seed_everything", "teacher_factory"]
+           "count_model_parameters", "resolve_model_factory", "seed_everything",
+           "teacher_factory"]
 
 ModelFactory = Callable[[Config], torch.nn.Module]
 DEFAULT_MODEL = "mononerd.models:MonoNeRD"
@@ -118,3 +119,18 @@ def teacher_factory(spec: Optional[str] = None, ckpt=None):
     if spec and ckpt:
         raise ValueError("pass either --teacher MODULE:NAME or --teacher-ckpt PATH, not both")
     return checkpoint_teacher(ckpt) if ckpt else spec
+
+
+def count_model_parameters(model: torch.nn.Module) -> dict[str, int]:
+    """Trainable parameters per component and ``total``: a MonoNeRD by the components of
+    :func:`mononerd.models.count_parameters`, any other model (the LiDAR teacher) by
+    its top-level modules."""
+    from mononerd.models import MonoNeRD, count_parameters
+
+    if isinstance(model, MonoNeRD):
+        return count_parameters(model)
+    counts = {name: sum(p.numel() for p in child.parameters() if p.requires_grad)
+              for name, child in model.named_children()}
+    counts = {k: v for k, v in counts.items() if v}
+    counts["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return counts

@@ -237,7 +237,10 @@ def train(
         if cfg.model.loss.imitation:
             if teacher_factory is None:
                 raise ValueError("model.loss.imitation > 0 needs a LiDAR teacher: pass "
-                                 "--teacher MODULE:NAME (a factory cfg -> nn.Module)")
+                                 "--teacher-ckpt RUN/last.pt (the built-in teacher, trained "
+                                 "with mononerd train on a model.kind: lidar_teacher config "
+                                 "such as kitti_teacher) or --teacher MODULE:NAME (a factory "
+                                 "cfg -> nn.Module)")
             seed_everything(tc.seed)
             teacher = build_teacher(cfg, teacher_factory, dev)
         model = build_model(cfg, model_factory, tc.seed, teacher=teacher).to(dev)
