@@ -58,9 +58,12 @@ def infer_frames(
     out_dir: str | Path,
     device="cpu",
     pictures: bool = True,
+    min_score: Optional[float] = None,
 ) -> dict[str, dict]:
-    """Run ``model`` on each sample, write ``OUT/<id>.txt`` and the pictures;
-    returns ``{frame_id: {"txt": path, "pictures": {kind: path}, "detections": n}}``."""
+    """Run ``model`` on each sample, write ``OUT/<id>.txt`` (every detection) and the
+    pictures (detections with score >= ``min_score``, default
+    :data:`mononerd.engine.pictures.DRAW_SCORE`); returns ``{frame_id: {"txt": path,
+    "pictures": {kind: path}, "detections": n}}``."""
     from mononerd.data.kitti import collate_kitti
     from mononerd.engine.pictures import save_frame_pictures
 
@@ -74,7 +77,8 @@ def infer_frames(
         lines = [str(ln) for ln in out["detections"][0]["kitti_lines"]]
         txt = out_dir / f"{fid}.txt"
         txt.write_text("".join(ln + "\n" for ln in lines))
-        pics = save_frame_pictures(out_dir, fid, batch, out, cfg) if pictures else {}
+        pics = (save_frame_pictures(out_dir, fid, batch, out, cfg, min_score=min_score)
+                if pictures else {})  # fmt: skip
         done[fid] = {"txt": str(txt), "pictures": pics, "detections": len(lines)}
     return done
 
@@ -90,6 +94,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="mononerd-infer", help="output folder (%(default)s)")
     parser.add_argument("--device", default=None, choices=("cpu", "cuda"))
     parser.add_argument("--no-pictures", action="store_true", help="only the KITTI files")
+    parser.add_argument("--min-score", type=float, default=None,
+                        help="lowest score drawn in the pictures (default 0.3; the KITTI "
+                             "files keep every detection)")  # fmt: skip
     parser.add_argument("--model", default=None, metavar="MODULE:NAME",
                         help="model factory (default: mononerd.models:MonoNeRD)")  # fmt: skip
 
@@ -119,7 +126,8 @@ def run_cli(args: argparse.Namespace) -> int:
             if args.ids is None:
                 ds.frames = ds.frames[:4]
             samples = [ds[i] for i in range(len(ds))]
-        done = infer_frames(model, cfg, samples, args.out, device, not args.no_pictures)
+        done = infer_frames(model, cfg, samples, args.out, device, not args.no_pictures,
+                            args.min_score)  # fmt: skip
     except (KittiFormatError, CheckpointError, FileNotFoundError, ValueError, ImportError) as exc:
         print(f"mononerd infer: error: {exc}", file=sys.stderr)
         return 1

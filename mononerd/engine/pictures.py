@@ -1,12 +1,20 @@
 """Pictures of one frame's prediction (matplotlib, Agg backend; PNG files).
 
-- ``<id>_boxes.png``: the predicted 3D boxes (projected corners, a colour per
-  class) on the input image, ground truth dashed when the frame has labels;
-- ``<id>_bev.png``: bird's-eye view of the boxes over the predicted density;
+- ``<id>_boxes.png``: the predicted 3D boxes (projected corners) on the input image,
+  ground truth dashed in :data:`GT_COLOUR` when the frame has labels;
+- ``<id>_bev.png``: bird's-eye view of the same boxes over the predicted density;
 - ``<id>_depth.png``: the rendered depth map (colour-mapped, with a colour bar);
 - ``<id>_rgb.png``: the rendered RGB;
 - ``<id>_density.png``: the predicted density summed over height (``bev_density``,
   the paper's Fig. 6 view), log-scaled, with a colour bar.
+
+Detections: only those with score >= ``min_score`` (default :data:`DRAW_SCORE`; the
+model keeps boxes from ``model.head.score_threshold``, the authors' 0.1, which on a
+frame is a crowd of low-score boxes) are drawn, solid, coloured by score with the
+:data:`SCORE_CMAP` colormap from ``min_score`` (red) to 1 (yellow), a colour bar and a
+label "class score" per box when the config has several classes; the title says the
+threshold and how many of the frame's detections pass it. The same holds for the 2D
+auxiliary head's boxes (``<id>_boxes_2d.png``).
 
 BEV axes: forward (pseudo-LiDAR x) up, left (y) to the left, metres, over the
 voxel grid's extent (``cfg.model.voxel``).
@@ -22,10 +30,12 @@ import numpy as np
 from mononerd.data.kitti_format import parse_label_lines
 from mononerd.geometry import box_corners_cam, box_corners_lidar, project_points
 
-__all__ = ["CLASS_COLOURS", "loss_curve", "save_frame_pictures"]
+__all__ = ["DRAW_SCORE", "GT_COLOUR", "SCORE_CMAP", "loss_curve",
+           "save_frame_pictures"]
 
-CLASS_COLOURS = {"Car": "#ff3b30", "Van": "#ff9500", "Pedestrian": "#34c759",
-                 "Person_sitting": "#30d158", "Cyclist": "#0a84ff", "Truck": "#bf5af2"}  # fmt: skip
+GT_COLOUR = "#00e5ff"  # ground truth: cyan, dashed (no score colour is near it)
+SCORE_CMAP = "autumn"  # detections: red (min_score) to yellow (score 1)
+DRAW_SCORE = 0.3  # the default lowest score drawn
 _EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
           (0, 4), (1, 5), (2, 6), (3, 7)]  # fmt: skip
 
@@ -39,10 +49,6 @@ def _plt():
     return plt
 
 
-def _colour(name: str) -> str:
-    return CLASS_COLOURS.get(name, "#ffd60a")
-
-
 def _np(x) -> np.ndarray:
     try:
         import torch
@@ -54,7 +60,57 @@ def _np(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def _draw_boxes_cam(ax, boxes: np.ndarray, names, P: np.ndarray, style: str = "-") -> None:
+class _ScoreStyle:
+    """Which detections are drawn (score >= ``min_score``, low scores first so the best
+    are on top) and their colours (``SCORE_CMAP`` over [min_score, 1])."""
+
+    def __init__(self, scores, min_score: float):
+        import matplotlib
+
+        self.scores = _np(scores).reshape(-1).astype(np.float64)
+        self.min_score = float(min_score)
+        keep = np.flatnonzero(self.scores >= self.min_score)
+        self.keep = keep[np.argsort(self.scores[keep], kind="stable")]
+        self.norm = matplotlib.colors.Normalize(self.min_score, max(1.0, self.min_score + 1e-6))
+        self.cmap = matplotlib.colormaps[SCORE_CMAP]
+
+    def colour(self, k: int) -> str:
+        return _hex(self.cmap(self.norm(self.scores[k])))
+
+    def label(self, k: int, name: str) -> str:
+        return f"{name} {self.scores[k]:.2f}"
+
+    def title(self) -> str:
+        return (f"{len(self.keep)} of {len(self.scores)} detections with score >= "
+                f"{self.min_score:.2f} (solid, coloured by score)")
+
+    def colour_bar(self, fig, ax, **kw) -> None:
+        import matplotlib
+
+        sm = matplotlib.cm.ScalarMappable(norm=self.norm, cmap=self.cmap)
+        fig.colorbar(sm, ax=ax, label="detection score", **kw)
+
+
+def _hex(rgba) -> str:
+    import matplotlib
+
+    return matplotlib.colors.to_hex(rgba)
+
+
+def _legend(ax, plt, gt: bool, loc: str = "lower right") -> None:
+    """Solid = detection (coloured by score), dashed cyan = ground truth."""
+    import matplotlib
+
+    top = _hex(matplotlib.colormaps[SCORE_CMAP](1.0))
+    handles = [plt.Line2D([], [], color=top, lw=1.2, label="detection (colour: score)")]
+    if gt:
+        handles.append(plt.Line2D([], [], color=GT_COLOUR, lw=1.2, ls="--",
+                                  label="ground truth"))  # fmt: skip
+    ax.legend(handles=handles, loc=loc, fontsize=7, framealpha=0.6)
+
+
+def _draw_boxes_cam(ax, boxes: np.ndarray, colours, P: np.ndarray, style: str = "-",
+                    labels=None) -> None:  # fmt: skip
     if len(boxes) == 0:
         return
     corners = box_corners_cam(boxes)  # [N, 8, 3]
@@ -63,20 +119,24 @@ def _draw_boxes_cam(ax, boxes: np.ndarray, names, P: np.ndarray, style: str = "-
             continue
         uv, _ = project_points(P, corners[k])
         for a, b in _EDGES:
-            ax.plot([uv[a, 0], uv[b, 0]], [uv[a, 1], uv[b, 1]], style, color=_colour(names[k]),
+            ax.plot([uv[a, 0], uv[b, 0]], [uv[a, 1], uv[b, 1]], style, color=colours[k],
                     linewidth=1.2)  # fmt: skip
+        if labels is not None:
+            top = int(np.argmin(uv[:, 1]))
+            ax.text(uv[top, 0], uv[top, 1] - 1, labels[k], color=colours[k], fontsize=6,
+                    ha="center", va="bottom", clip_on=True)  # fmt: skip
 
 
-def _draw_boxes_bev(ax, boxes_lidar: np.ndarray, names, style: str = "-") -> None:
+def _draw_boxes_bev(ax, boxes_lidar: np.ndarray, colours, style: str = "-") -> None:
     if len(boxes_lidar) == 0:
         return
     corners = box_corners_lidar(boxes_lidar)[:, :4, :2]  # [N, 4, (x, y)]
     for k in range(len(boxes_lidar)):
         c = np.vstack([corners[k], corners[k][:1]])
-        ax.plot(c[:, 1], c[:, 0], style, color=_colour(names[k]), linewidth=1.2)
+        ax.plot(c[:, 1], c[:, 0], style, color=colours[k], linewidth=1.2)
         front = corners[k][[0, 3]].mean(0)  # the +length face
         centre = corners[k].mean(0)
-        ax.plot([centre[1], front[1]], [centre[0], front[0]], style, color=_colour(names[k]),
+        ax.plot([centre[1], front[1]], [centre[0], front[0]], style, color=colours[k],
                 linewidth=1.0)  # fmt: skip
 
 
@@ -88,11 +148,14 @@ def save_frame_pictures(
     cfg,
     index: int = 0,
     dpi: int = 110,
+    min_score: Optional[float] = None,
 ) -> dict[str, str]:
     """Write the pictures of batch item ``index`` (``sample`` = the batch given to the
     model, ``output`` = its eval-mode output): ``boxes``, ``bev``, ``depth``, ``rgb``,
     ``density``, and ``boxes_2d`` when the 2D auxiliary head is on; returns
-    ``{kind: path}``."""
+    ``{kind: path}``. Detections with a score below ``min_score`` (default
+    :data:`DRAW_SCORE`) are not drawn."""
+    min_score = DRAW_SCORE if min_score is None else float(min_score)
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -105,16 +168,17 @@ def save_frame_pictures(
                                 anno["rotation_y"][:, None]], axis=1)  # fmt: skip
     names = [str(n) for n in anno["name"]]
     classes = list(cfg.data.classes)
+    many = len(classes) > 1
+    img_style = _ScoreStyle(anno["score"], min_score)
     bl = _np(det["boxes_lidar"]).reshape(-1, 7).astype(np.float64)
     bl_names = [classes[int(c)] if 0 <= int(c) < len(classes) else "?"
                 for c in _np(det["labels"]).reshape(-1)]  # fmt: skip
+    bev_style = _ScoreStyle(det["scores"], min_score)
     gt_cam = gt_lidar = None
-    gt_names: list[str] = []
     if "num_gt" in sample:
         n = int(sample["num_gt"][index])
         gt_cam = _np(sample["gt_boxes_cam"][index])[:n].astype(np.float64)
         gt_lidar = _np(sample["gt_boxes_lidar"][index])[:n].astype(np.float64)
-        gt_names = list(sample["gt_names"][index])
     paths: dict[str, str] = {}
     aspect = in_w / max(in_h, 1)
     wide = (min(12.0, max(6.0, 2.2 * aspect)), min(12.0, max(6.0, 2.2 * aspect)) / aspect + 0.6)
@@ -129,12 +193,16 @@ def save_frame_pictures(
     fig, ax = plt.subplots(figsize=wide)
     ax.imshow(image)
     if gt_cam is not None:
-        _draw_boxes_cam(ax, gt_cam, gt_names, P2, style="--")
-    _draw_boxes_cam(ax, boxes_cam, names, P2)
+        _draw_boxes_cam(ax, gt_cam, [GT_COLOUR] * len(gt_cam), P2, style="--")
+    k = img_style.keep
+    _draw_boxes_cam(ax, boxes_cam[k], [img_style.colour(i) for i in k], P2,
+                    labels=[img_style.label(i, names[i]) for i in k] if many else None)
     ax.set_xlim(0, in_w - 1)
     ax.set_ylim(in_h - 1, 0)
     ax.set_axis_off()
-    ax.set_title(f"{frame_id}: {len(names)} detections (solid), ground truth dashed")
+    _legend(ax, plt, gt_cam is not None)
+    img_style.colour_bar(fig, ax, fraction=0.025, pad=0.01)
+    ax.set_title(f"{frame_id}: {img_style.title()};\nground truth dashed", fontsize=9)
     save(fig, "boxes")
 
     # 2D detections of the auxiliary head (when it is on)
@@ -142,23 +210,29 @@ def save_frame_pictures(
         d2 = output["detections_2d"][index]
         fig, ax = plt.subplots(figsize=wide)
         ax.imshow(image)
-        if "gt_boxes_2d" in sample and "num_gt" in sample:
+        has_gt = "gt_boxes_2d" in sample and "num_gt" in sample
+        if has_gt:
             n = int(sample["num_gt"][index])
             for x1, y1, x2, y2 in _np(sample["gt_boxes_2d"][index])[:n]:
                 ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False,
-                                           ls="--", lw=1.0, ec="white"))
-        for (x1, y1, x2, y2), score, label in zip(_np(d2["boxes"]).reshape(-1, 4),
-                                                  _np(d2["scores"]).reshape(-1),
-                                                  _np(d2["labels"]).reshape(-1)):
-            name = classes[int(label)] if 0 <= int(label) < len(classes) else "?"
+                                           ls="--", lw=1.0, ec=GT_COLOUR))
+        st = _ScoreStyle(d2["scores"], min_score)
+        boxes2, labels2 = _np(d2["boxes"]).reshape(-1, 4), _np(d2["labels"]).reshape(-1)
+        for i in st.keep:
+            x1, y1, x2, y2 = boxes2[i]
+            name = classes[int(labels2[i])] if 0 <= int(labels2[i]) < len(classes) else "?"
             ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, lw=1.2,
-                                       ec=_colour(name)))
-            ax.text(x1, y1, f"{score:.2f}", color=_colour(name), fontsize=6, va="bottom")
+                                       ec=st.colour(i)))
+            if many:
+                ax.text(x1, y1, st.label(i, name), color=st.colour(i), fontsize=6,
+                        va="bottom", clip_on=True)  # fmt: skip
         ax.set_xlim(0, in_w - 1)
         ax.set_ylim(in_h - 1, 0)
         ax.set_axis_off()
-        ax.set_title(f"{frame_id}: 2D auxiliary head, {len(_np(d2['scores']).reshape(-1))} "
-                     f"detections (solid), ground truth dashed")
+        _legend(ax, plt, has_gt)
+        st.colour_bar(fig, ax, fraction=0.025, pad=0.01)
+        ax.set_title(f"{frame_id}: 2D auxiliary head, {st.title()};\nground truth dashed",
+                     fontsize=9)  # fmt: skip
         save(fig, "boxes_2d")
 
     # BEV: boxes over the density
@@ -170,13 +244,21 @@ def save_frame_pictures(
         ax.imshow(np.log1p(np.maximum(dens, 0)).T, origin="lower", extent=extent, cmap="gray",
                   aspect="equal", interpolation="nearest")  # fmt: skip
     if gt_lidar is not None:
-        _draw_boxes_bev(ax, gt_lidar, gt_names, style="--")
-    _draw_boxes_bev(ax, bl, bl_names)
+        _draw_boxes_bev(ax, gt_lidar, [GT_COLOUR] * len(gt_lidar), style="--")
+    k = bev_style.keep
+    _draw_boxes_bev(ax, bl[k], [bev_style.colour(i) for i in k])
+    for i in k if many else []:
+        x, y = bl[i, 0], bl[i, 1]
+        ax.text(y, x + 0.5 * bl[i, 3] + 0.3, bev_style.label(i, bl_names[i]),
+                color=bev_style.colour(i), fontsize=6, ha="center", va="bottom",
+                clip_on=True)  # fmt: skip
     ax.set_xlim(v.y[1], v.y[0])
     ax.set_ylim(v.x[0], v.x[1])
     ax.set_xlabel("left (m)")
     ax.set_ylabel("forward (m)")
-    ax.set_title("bird's-eye view: detections (solid), ground truth (dashed)")
+    _legend(ax, plt, gt_lidar is not None, loc="upper right")
+    bev_style.colour_bar(fig, ax, fraction=0.04, pad=0.02)
+    ax.set_title(f"bird's-eye view: {bev_style.title()};\nground truth dashed", fontsize=9)
     save(fig, "bev")
 
     # rendered depth
