@@ -1,7 +1,7 @@
 # MonoNeRD on KITTI (the paper's setting; the authors' mononerd.3d-and-bev config
 # with the optional LiDAR-teacher imitation and 2D auxiliary head switched off; their
 # config trains with both: loss.aux_2d: 1.0 switches the 2D head on, model.aux_2d holds
-# its settings).
+# its settings). configs/kitti_paper.yaml is the authors' recipe with both on.
 name: kitti
 data:
   root: data/kitti
@@ -78,7 +78,7 @@ model:
     dir: 0.2
     iou: 1.0
     code_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-    imitation: 0.0            # > 0 needs a LiDAR teacher module (Python API)
+    imitation: 0.0            # > 0 needs a teacher: --teacher-ckpt (the authors: 1.0, kitti_paper)
     aux_2d: 0.0               # > 0 switches the 2D auxiliary head on (the authors: 1.0)
   aux_2d:                     # the authors' ATSSAdvHead settings
     branch: [128, 32]
