@@ -25,8 +25,9 @@ import torch
 from mononerd.config import Config, config_from_dict
 
 __all__ = ["MODEL_KINDS", "ModelFactory", "build_model", "build_teacher", "checkpoint_teacher",
-           "default_device", "load_pretrained_backbone", "load_trained_model", "resolve_device",
-           "resolve_model_factory", "seed_everything", "teacher_factory"]
+           "count_model_parameters", "default_device", "load_pretrained_backbone",
+           "load_trained_model", "resolve_device", "resolve_model_factory", "seed_everything",
+           "teacher_factory"]
 
 ModelFactory = Callable[[Config], torch.nn.Module]
 DEFAULT_MODEL = "mononerd.models:MonoNeRD"
@@ -216,3 +217,18 @@ def teacher_factory(spec: Optional[str] = None, ckpt=None):
     if spec and ckpt:
         raise ValueError("pass either --teacher MODULE:NAME or --teacher-ckpt PATH, not both")
     return checkpoint_teacher(ckpt) if ckpt else spec
+
+
+def count_model_parameters(model: torch.nn.Module) -> dict[str, int]:
+    """Trainable parameters per component and ``total``: a MonoNeRD by the components of
+    :func:`mononerd.models.count_parameters`, any other model (the LiDAR teacher) by
+    its top-level modules."""
+    from mononerd.models import MonoNeRD, count_parameters
+
+    if isinstance(model, MonoNeRD):
+        return count_parameters(model)
+    counts = {name: sum(p.numel() for p in child.parameters() if p.requires_grad)
+              for name, child in model.named_children()}
+    counts = {k: v for k, v in counts.items() if v}
+    counts["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return counts
