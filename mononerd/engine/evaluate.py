@@ -135,7 +135,7 @@ def _predict(model: torch.nn.Module, batches, device, classes: Sequence[str],
              det_dir: Optional[Path], depth: _DepthError
              ) -> tuple[list[str], list[dict], list[dict]]:
     """The model's detections of each frame: ids, annotations (the parsed KITTI lines;
-    label ``k`` is ``classes[k - 1]``), written to ``det_dir/<id>.txt``, and the same
+    label ``k`` is ``classes[k]``), written to ``det_dir/<id>.txt``, and the same
     detections unrounded (float64 camera boxes and scores,
     :func:`mononerd.data.kitti_output.kitti_detections`); the depth error accumulated.
     RNG states and the train/eval mode are restored."""

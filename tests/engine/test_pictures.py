@@ -12,9 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from mononerd.config import load_config  # noqa: E402
-from mononerd.data.kitti_format import format_label_line  # noqa: E402
 from mononerd.engine import pictures  # noqa: E402
-from mononerd.geometry import boxes_cam_to_lidar  # noqa: E402
+from mononerd.geometry import Camera, boxes_cam_to_lidar  # noqa: E402
 
 P2 = np.array([[180.0, 0.0, 160.0, 0.0], [0.0, 180.0, 48.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 GT = np.array([[-3.0, 1.6, 15.0, 1.5, 1.6, 3.9, 0.3],     # x, y, z (bottom), h, w, l, ry
@@ -26,13 +25,10 @@ def frame():
     dets = np.concatenate([GT, GT, GT[:1]])[: len(SCORES)].copy()
     dets[:, 0] += np.linspace(-0.5, 0.5, len(SCORES))
     lidar = boxes_cam_to_lidar(dets)
-    lines = [format_label_line("Car", 0.0, 0, 0.0, [10.0, 10.0, 50.0, 50.0],
-                               b[3:6].tolist(), b[:3].tolist(), float(b[6]), s)
-             for b, s in zip(dets, SCORES)]  # fmt: skip
     sample = {
-        "input_shape": torch.tensor([[96, 320]]),
+        "camera": Camera.stack([Camera.from_preprocessing(P2, None, 0, 0, 1.0, (96, 320),
+                                                          (96, 320))]),
         "image_raw": torch.rand(1, 3, 96, 320),
-        "P2": torch.from_numpy(P2)[None].float(),
         "num_gt": torch.tensor([2]),
         "gt_boxes_cam": torch.from_numpy(GT)[None].float(),
         "gt_boxes_lidar": torch.from_numpy(boxes_cam_to_lidar(GT))[None].float(),
@@ -40,8 +36,7 @@ def frame():
     }
     output = {
         "detections": [{"boxes_lidar": torch.from_numpy(lidar).float(),
-                        "scores": torch.tensor(SCORES), "labels": torch.zeros(5, dtype=torch.long),
-                        "kitti_lines": lines}],
+                        "scores": torch.tensor(SCORES), "labels": torch.zeros(5, dtype=torch.long)}],
         "bev_density": torch.rand(1, 80, 80), "depth": None, "rgb": None,
     }  # fmt: skip
     return sample, output
