@@ -36,7 +36,8 @@ def frame():
     }
     output = {
         "detections": [{"boxes_lidar": torch.from_numpy(lidar).float(),
-                        "scores": torch.tensor(SCORES), "labels": torch.zeros(5, dtype=torch.long)}],
+                        "scores": torch.tensor(SCORES),
+                        "labels": torch.zeros(5, dtype=torch.long)}],
         "bev_density": torch.rand(1, 80, 80), "depth": None, "rgb": None,
     }  # fmt: skip
     return sample, output
