@@ -22,6 +22,7 @@ voxel grid's extent (``cfg.model.voxel``).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -139,6 +140,241 @@ def _draw_boxes_bev(ax, boxes_lidar: np.ndarray, colours, style: str = "-") -> N
                 linewidth=1.0)  # fmt: skip
 
 
+def _class_name(classes: list[str], label) -> str:
+    """The class name of a 0-based label; ``"?"`` outside ``classes``."""
+    return classes[int(label)] if 0 <= int(label) < len(classes) else "?"
+
+
+@dataclass
+class _Frame:
+    """What the pictures of one frame draw: the input image and its projection, the
+    detections (as written to the KITTI file and as the model's LiDAR boxes), the
+    ground truth, the rendered maps and the grid they live on."""
+
+    frame_id: str
+    image: np.ndarray  # [in_h, in_w, 3] in [0, 1]
+    in_h: int
+    in_w: int
+    P2: np.ndarray  # [3, 4]
+    classes: list[str]
+    min_score: float
+    boxes_cam: np.ndarray  # [N, 7] camera boxes of the KITTI lines
+    names_cam: list[str]
+    scores_cam: np.ndarray  # [N] the scores the KITTI lines give
+    boxes_lidar: np.ndarray  # [M, 7] the model's boxes
+    names_lidar: list[str]
+    scores_lidar: Any  # [M] the model's scores
+    detections_2d: Optional[dict[str, Any]]  # the 2D head's boxes, scores, labels
+    gt_cam: Optional[np.ndarray]  # [G, 7]; None without labels
+    gt_lidar: Optional[np.ndarray]  # [G, 7]
+    gt_2d: Optional[np.ndarray]  # [G, 4] x1, y1, x2, y2
+    density: Optional[np.ndarray]  # [nx, ny] density summed over height
+    depth: Optional[np.ndarray]  # [in_h, in_w] metres
+    rgb: Optional[np.ndarray]  # [in_h, in_w, 3]
+    voxel: Any  # cfg.model.voxel
+    depth_range: tuple[float, float]  # cfg.model.frustum near, far
+
+    @property
+    def many(self) -> bool:
+        """Several classes: each drawn box is labelled "class score"."""
+        return len(self.classes) > 1
+
+    @property
+    def wide(self) -> tuple[float, float]:
+        """Figure size (inches) of the image-shaped pictures: 6 to 12 wide."""
+        aspect = self.in_w / max(self.in_h, 1)
+        w = min(12.0, max(6.0, 2.2 * aspect))
+        return (w, w / aspect + 0.6)
+
+    @property
+    def bev_size(self) -> tuple[float, float]:
+        """Figure size (inches) of the bird's-eye pictures: 6 wide, the grid's aspect."""
+        v = self.voxel
+        return (6, 6 * (v.x[1] - v.x[0]) / (v.y[1] - v.y[0]))
+
+    @property
+    def bev_extent(self) -> tuple[float, float, float, float]:
+        """``imshow`` extent of the density: (y_min, y_max, x_min, x_max) metres."""
+        v = self.voxel
+        return (v.y[0], v.y[1], v.x[0], v.x[1])
+
+
+def _camera_detections(frame_id: str, det: dict[str, Any], classes, camera):
+    """The detections as the KITTI file has them: camera boxes [N, 7] (x, y, z, h, w,
+    l, ry), names and the written scores."""
+    lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"], classes, camera)
+    anno = parse_label_lines(lines, f"<detections of {frame_id}>")
+    boxes = np.concatenate([anno["location"], anno["dimensions"],
+                            anno["rotation_y"][:, None]], axis=1)  # fmt: skip
+    return boxes, [str(n) for n in anno["name"]], anno["score"]
+
+
+def _ground_truth(sample: dict[str, Any], index: int):
+    """The first ``num_gt`` ground-truth boxes of item ``index``: camera [G, 7], LiDAR
+    [G, 7] and 2D [G, 4] (the last None without ``gt_boxes_2d``); all None without labels."""
+    if "num_gt" not in sample:
+        return None, None, None
+    n = int(sample["num_gt"][index])
+    gt_cam = _np(sample["gt_boxes_cam"][index])[:n].astype(np.float64)
+    gt_lidar = _np(sample["gt_boxes_lidar"][index])[:n].astype(np.float64)
+    gt_2d = _np(sample["gt_boxes_2d"][index])[:n] if "gt_boxes_2d" in sample else None
+    return gt_cam, gt_lidar, gt_2d
+
+
+def _gather_frame(frame_id: str, sample: dict[str, Any], output: dict[str, Any], cfg,
+                  index: int, min_score: float) -> _Frame:  # fmt: skip
+    """Item ``index`` of the batch ``sample`` and the model's ``output`` as a
+    :class:`_Frame` (the image and the rendered maps cut to the input shape)."""
+    camera = sample["camera"][index]
+    in_h, in_w = (int(v) for v in _np(camera.input_shape))
+
+    def item(key: str):
+        return _np(output[key][index]) if output.get(key) is not None else None
+
+    classes = list(cfg.data.classes)
+    det = output["detections"][index]
+    boxes_cam, names_cam, scores_cam = _camera_detections(frame_id, det, cfg.data.classes,
+                                                          camera)  # fmt: skip
+    gt_cam, gt_lidar, gt_2d = _ground_truth(sample, index)
+    depth, rgb = item("depth"), item("rgb")
+    d2 = output.get("detections_2d")
+    return _Frame(
+        frame_id=frame_id,
+        image=_np(sample["image_raw"][index]).transpose(1, 2, 0)[:in_h, :in_w].clip(0, 1),
+        in_h=in_h, in_w=in_w, P2=_np(camera.P2).astype(np.float64), classes=classes,
+        min_score=min_score, boxes_cam=boxes_cam, names_cam=names_cam, scores_cam=scores_cam,
+        boxes_lidar=_np(det["boxes_lidar"]).reshape(-1, 7).astype(np.float64),
+        names_lidar=[_class_name(classes, c) for c in _np(det["labels"]).reshape(-1)],
+        scores_lidar=det["scores"], detections_2d=None if d2 is None else d2[index],
+        gt_cam=gt_cam, gt_lidar=gt_lidar, gt_2d=gt_2d, density=item("bev_density"),
+        depth=None if depth is None else depth[:in_h, :in_w],
+        rgb=None if rgb is None else rgb.transpose(1, 2, 0)[:in_h, :in_w].clip(0, 1),
+        voxel=cfg.model.voxel,
+        depth_range=(cfg.model.frustum.near, cfg.model.frustum.far),
+    )  # fmt: skip
+
+
+def _finish_image_axes(fig, ax, plt, f: _Frame, style: _ScoreStyle, has_gt: bool,
+                       what: str) -> None:  # fmt: skip
+    """Input-image axes: pixel limits, no axes, legend, score colour bar, title."""
+    ax.set_xlim(0, f.in_w - 1)
+    ax.set_ylim(f.in_h - 1, 0)
+    ax.set_axis_off()
+    _legend(ax, plt, has_gt)
+    style.colour_bar(fig, ax, fraction=0.025, pad=0.01)
+    ax.set_title(f"{f.frame_id}: {what}{style.title()};\nground truth dashed", fontsize=9)
+
+
+def _boxes_picture(plt, f: _Frame):
+    """The 3D boxes (projected corners) on the input image, ground truth dashed."""
+    fig, ax = plt.subplots(figsize=f.wide)
+    ax.imshow(f.image)
+    if f.gt_cam is not None:
+        _draw_boxes_cam(ax, f.gt_cam, [GT_COLOUR] * len(f.gt_cam), f.P2, style="--")
+    st = _ScoreStyle(f.scores_cam, f.min_score)
+    k = st.keep
+    _draw_boxes_cam(ax, f.boxes_cam[k], [st.colour(i) for i in k], f.P2,
+                    labels=[st.label(i, f.names_cam[i]) for i in k] if f.many else None)
+    _finish_image_axes(fig, ax, plt, f, st, f.gt_cam is not None, "")
+    return fig
+
+
+def _boxes_2d_picture(plt, f: _Frame):
+    """The 2D auxiliary head's boxes on the input image (None when the head is off)."""
+    if f.detections_2d is None:
+        return None
+    d2 = f.detections_2d
+    fig, ax = plt.subplots(figsize=f.wide)
+    ax.imshow(f.image)
+    for x1, y1, x2, y2 in f.gt_2d if f.gt_2d is not None else []:
+        ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False,
+                                   ls="--", lw=1.0, ec=GT_COLOUR))  # fmt: skip
+    st = _ScoreStyle(d2["scores"], f.min_score)
+    boxes2, labels2 = _np(d2["boxes"]).reshape(-1, 4), _np(d2["labels"]).reshape(-1)
+    for i in st.keep:
+        x1, y1, x2, y2 = boxes2[i]
+        ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, lw=1.2,
+                                   ec=st.colour(i)))  # fmt: skip
+        if f.many:
+            ax.text(x1, y1, st.label(i, _class_name(f.classes, labels2[i])),
+                    color=st.colour(i), fontsize=6, va="bottom", clip_on=True)  # fmt: skip
+    _finish_image_axes(fig, ax, plt, f, st, f.gt_2d is not None, "2D auxiliary head, ")
+    return fig
+
+
+def _bev_picture(plt, f: _Frame):
+    """Bird's-eye view of the LiDAR boxes over the log density (gray), ground truth
+    dashed; forward up, left to the left."""
+    v = f.voxel
+    fig, ax = plt.subplots(figsize=f.bev_size)
+    if f.density is not None:
+        ax.imshow(np.log1p(np.maximum(f.density, 0)).T, origin="lower", extent=f.bev_extent,
+                  cmap="gray", aspect="equal", interpolation="nearest")  # fmt: skip
+    if f.gt_lidar is not None:
+        _draw_boxes_bev(ax, f.gt_lidar, [GT_COLOUR] * len(f.gt_lidar), style="--")
+    st = _ScoreStyle(f.scores_lidar, f.min_score)
+    bl, k = f.boxes_lidar, st.keep
+    _draw_boxes_bev(ax, bl[k], [st.colour(i) for i in k])
+    for i in k if f.many else []:
+        x, y = bl[i, 0], bl[i, 1]
+        ax.text(y, x + 0.5 * bl[i, 3] + 0.3, st.label(i, f.names_lidar[i]),
+                color=st.colour(i), fontsize=6, ha="center", va="bottom",
+                clip_on=True)  # fmt: skip
+    ax.set_xlim(v.y[1], v.y[0])
+    ax.set_ylim(v.x[0], v.x[1])
+    ax.set_xlabel("left (m)")
+    ax.set_ylabel("forward (m)")
+    _legend(ax, plt, f.gt_lidar is not None, loc="upper right")
+    st.colour_bar(fig, ax, fraction=0.04, pad=0.02)
+    ax.set_title(f"bird's-eye view: {st.title()};\nground truth dashed", fontsize=9)
+    return fig
+
+
+def _depth_picture(plt, f: _Frame):
+    """The rendered depth, turbo over [near, far] with a colour bar (None without it)."""
+    if f.depth is None:
+        return None
+    fig, ax = plt.subplots(figsize=f.wide)
+    near, far = f.depth_range
+    im = ax.imshow(f.depth, cmap="turbo", vmin=near, vmax=far)
+    fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="depth (m)")
+    ax.set_axis_off()
+    ax.set_title("rendered depth")
+    return fig
+
+
+def _rgb_picture(plt, f: _Frame):
+    """The rendered RGB (None without it)."""
+    if f.rgb is None:
+        return None
+    fig, ax = plt.subplots(figsize=f.wide)
+    ax.imshow(f.rgb)
+    ax.set_axis_off()
+    ax.set_title("rendered RGB")
+    return fig
+
+
+def _density_picture(plt, f: _Frame):
+    """The density summed over height, log(1 + d) in magma (the paper's Fig. 6 view;
+    None without it)."""
+    if f.density is None:
+        return None
+    v = f.voxel
+    fig, ax = plt.subplots(figsize=f.bev_size)
+    im = ax.imshow(np.log1p(np.maximum(f.density, 0)).T, origin="lower", extent=f.bev_extent,
+                   cmap="magma", aspect="equal", interpolation="bilinear")  # fmt: skip
+    fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02, label="log(1 + density summed over z)")
+    ax.set_xlim(v.y[1], v.y[0])
+    ax.set_xlabel("left (m)")
+    ax.set_ylabel("forward (m)")
+    ax.set_title("predicted density (bird's-eye view)")
+    return fig
+
+
+_PICTURES = {"boxes": _boxes_picture, "boxes_2d": _boxes_2d_picture, "bev": _bev_picture,
+             "depth": _depth_picture, "rgb": _rgb_picture, "density": _density_picture}
+
+
 def save_frame_pictures(
     out_dir: str | Path,
     frame_id: str,
@@ -158,142 +394,16 @@ def save_frame_pictures(
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    camera = sample["camera"][index]
-    in_h, in_w = (int(v) for v in _np(camera.input_shape))
-    image = _np(sample["image_raw"][index]).transpose(1, 2, 0)[:in_h, :in_w].clip(0, 1)
-    P2 = _np(camera.P2).astype(np.float64)
-    det = output["detections"][index]
-    lines = kitti_lines(det["boxes_lidar"], det["scores"], det["labels"], cfg.data.classes,
-                        camera)
-    anno = parse_label_lines(lines, f"<detections of {frame_id}>")
-    boxes_cam = np.concatenate([anno["location"], anno["dimensions"],
-                                anno["rotation_y"][:, None]], axis=1)  # fmt: skip
-    names = [str(n) for n in anno["name"]]
-    classes = list(cfg.data.classes)
-    many = len(classes) > 1
-    img_style = _ScoreStyle(anno["score"], min_score)
-    bl = _np(det["boxes_lidar"]).reshape(-1, 7).astype(np.float64)
-    bl_names = [classes[int(c)] if 0 <= int(c) < len(classes) else "?"
-                for c in _np(det["labels"]).reshape(-1)]  # fmt: skip
-    bev_style = _ScoreStyle(det["scores"], min_score)
-    gt_cam = gt_lidar = None
-    if "num_gt" in sample:
-        n = int(sample["num_gt"][index])
-        gt_cam = _np(sample["gt_boxes_cam"][index])[:n].astype(np.float64)
-        gt_lidar = _np(sample["gt_boxes_lidar"][index])[:n].astype(np.float64)
+    frame = _gather_frame(frame_id, sample, output, cfg, index, min_score)
     paths: dict[str, str] = {}
-    aspect = in_w / max(in_h, 1)
-    wide = (min(12.0, max(6.0, 2.2 * aspect)), min(12.0, max(6.0, 2.2 * aspect)) / aspect + 0.6)
-
-    def save(fig, kind: str) -> None:
-        p = out_dir / f"{frame_id}_{kind}.png"
-        fig.savefig(p, dpi=dpi, bbox_inches="tight")
+    for kind, draw in _PICTURES.items():
+        fig = draw(plt, frame)
+        if fig is None:
+            continue
+        path = out_dir / f"{frame_id}_{kind}.png"
+        fig.savefig(path, dpi=dpi, bbox_inches="tight")
         plt.close(fig)
-        paths[kind] = str(p)
-
-    # 3D boxes on the image
-    fig, ax = plt.subplots(figsize=wide)
-    ax.imshow(image)
-    if gt_cam is not None:
-        _draw_boxes_cam(ax, gt_cam, [GT_COLOUR] * len(gt_cam), P2, style="--")
-    k = img_style.keep
-    _draw_boxes_cam(ax, boxes_cam[k], [img_style.colour(i) for i in k], P2,
-                    labels=[img_style.label(i, names[i]) for i in k] if many else None)
-    ax.set_xlim(0, in_w - 1)
-    ax.set_ylim(in_h - 1, 0)
-    ax.set_axis_off()
-    _legend(ax, plt, gt_cam is not None)
-    img_style.colour_bar(fig, ax, fraction=0.025, pad=0.01)
-    ax.set_title(f"{frame_id}: {img_style.title()};\nground truth dashed", fontsize=9)
-    save(fig, "boxes")
-
-    # 2D detections of the auxiliary head (when it is on)
-    if output.get("detections_2d") is not None:
-        d2 = output["detections_2d"][index]
-        fig, ax = plt.subplots(figsize=wide)
-        ax.imshow(image)
-        has_gt = "gt_boxes_2d" in sample and "num_gt" in sample
-        if has_gt:
-            n = int(sample["num_gt"][index])
-            for x1, y1, x2, y2 in _np(sample["gt_boxes_2d"][index])[:n]:
-                ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False,
-                                           ls="--", lw=1.0, ec=GT_COLOUR))
-        st = _ScoreStyle(d2["scores"], min_score)
-        boxes2, labels2 = _np(d2["boxes"]).reshape(-1, 4), _np(d2["labels"]).reshape(-1)
-        for i in st.keep:
-            x1, y1, x2, y2 = boxes2[i]
-            name = classes[int(labels2[i])] if 0 <= int(labels2[i]) < len(classes) else "?"
-            ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, lw=1.2,
-                                       ec=st.colour(i)))
-            if many:
-                ax.text(x1, y1, st.label(i, name), color=st.colour(i), fontsize=6,
-                        va="bottom", clip_on=True)  # fmt: skip
-        ax.set_xlim(0, in_w - 1)
-        ax.set_ylim(in_h - 1, 0)
-        ax.set_axis_off()
-        _legend(ax, plt, has_gt)
-        st.colour_bar(fig, ax, fraction=0.025, pad=0.01)
-        ax.set_title(f"{frame_id}: 2D auxiliary head, {st.title()};\nground truth dashed",
-                     fontsize=9)  # fmt: skip
-        save(fig, "boxes_2d")
-
-    # BEV: boxes over the density
-    v = cfg.model.voxel
-    extent = (v.y[0], v.y[1], v.x[0], v.x[1])
-    dens = _np(output["bev_density"][index]) if output.get("bev_density") is not None else None
-    fig, ax = plt.subplots(figsize=(6, 6 * (v.x[1] - v.x[0]) / (v.y[1] - v.y[0])))
-    if dens is not None:
-        ax.imshow(np.log1p(np.maximum(dens, 0)).T, origin="lower", extent=extent, cmap="gray",
-                  aspect="equal", interpolation="nearest")  # fmt: skip
-    if gt_lidar is not None:
-        _draw_boxes_bev(ax, gt_lidar, [GT_COLOUR] * len(gt_lidar), style="--")
-    k = bev_style.keep
-    _draw_boxes_bev(ax, bl[k], [bev_style.colour(i) for i in k])
-    for i in k if many else []:
-        x, y = bl[i, 0], bl[i, 1]
-        ax.text(y, x + 0.5 * bl[i, 3] + 0.3, bev_style.label(i, bl_names[i]),
-                color=bev_style.colour(i), fontsize=6, ha="center", va="bottom",
-                clip_on=True)  # fmt: skip
-    ax.set_xlim(v.y[1], v.y[0])
-    ax.set_ylim(v.x[0], v.x[1])
-    ax.set_xlabel("left (m)")
-    ax.set_ylabel("forward (m)")
-    _legend(ax, plt, gt_lidar is not None, loc="upper right")
-    bev_style.colour_bar(fig, ax, fraction=0.04, pad=0.02)
-    ax.set_title(f"bird's-eye view: {bev_style.title()};\nground truth dashed", fontsize=9)
-    save(fig, "bev")
-
-    # rendered depth
-    if output.get("depth") is not None:
-        depth = _np(output["depth"][index])[:in_h, :in_w]
-        fig, ax = plt.subplots(figsize=wide)
-        im = ax.imshow(depth, cmap="turbo", vmin=cfg.model.frustum.near,
-                       vmax=cfg.model.frustum.far)  # fmt: skip
-        fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="depth (m)")
-        ax.set_axis_off()
-        ax.set_title("rendered depth")
-        save(fig, "depth")
-
-    # rendered RGB
-    if output.get("rgb") is not None:
-        rgb = _np(output["rgb"][index]).transpose(1, 2, 0)[:in_h, :in_w].clip(0, 1)
-        fig, ax = plt.subplots(figsize=wide)
-        ax.imshow(rgb)
-        ax.set_axis_off()
-        ax.set_title("rendered RGB")
-        save(fig, "rgb")
-
-    # density (paper Fig. 6 style)
-    if dens is not None:
-        fig, ax = plt.subplots(figsize=(6, 6 * (v.x[1] - v.x[0]) / (v.y[1] - v.y[0])))
-        im = ax.imshow(np.log1p(np.maximum(dens, 0)).T, origin="lower", extent=extent,
-                       cmap="magma", aspect="equal", interpolation="bilinear")  # fmt: skip
-        fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02, label="log(1 + density summed over z)")
-        ax.set_xlim(v.y[1], v.y[0])
-        ax.set_xlabel("left (m)")
-        ax.set_ylabel("forward (m)")
-        ax.set_title("predicted density (bird's-eye view)")
-        save(fig, "density")
+        paths[kind] = str(path)
     return paths
 
 
