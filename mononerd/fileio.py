@@ -1,7 +1,8 @@
 """Writing output files so that a failed write names its path and leaves no partial
 file that looks complete.
 
-:func:`atomic_write` writes a temporary file beside the target (``.NAME.tmpPID``)
+:func:`atomic_write` (and :func:`atomic_write_via`, for writers that take a path) writes
+a temporary file beside the target (``.NAME.tmpPID``)
 and renames it over the target (``os.replace``): the target is either the old
 file or the whole new one. A failed write (disk full, file-size limit, a folder
 that is not writable) removes the temporary file and raises :class:`WriteError`
@@ -14,9 +15,10 @@ from __future__ import annotations
 import errno
 import os
 from pathlib import Path
-from typing import Optional, Union
+from typing import Any, Callable, Optional, Union
 
-__all__ = ["WriteError", "atomic_write", "output_dir", "remove_quietly", "write_error"]
+__all__ = ["WriteError", "atomic_write", "atomic_write_via", "output_dir", "remove_quietly",
+           "write_error"]
 
 _FULL = {errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.ENOSPC)}
 _DENIED = {errno.EACCES, errno.EPERM, errno.EROFS}
@@ -64,14 +66,25 @@ def atomic_write(path: Union[str, os.PathLike], data: Union[bytes, str],
                  fsync: bool = True) -> Path:  # fmt: skip
     """Write ``data`` (str: UTF-8) to ``path`` through a temporary file and a rename;
     ``fsync``: flush it to the disk before the rename. Raises :class:`WriteError`."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+
+    def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
             f.write(data.encode("utf-8") if isinstance(data, str) else data)
             f.flush()
             if fsync:
                 os.fsync(f.fileno())
+
+    return atomic_write_via(path, write)
+
+
+def atomic_write_via(path: Union[str, os.PathLike], write: Callable[[Path], Any]) -> Path:
+    """``write(tmp)`` to a temporary name next to ``path``, then renamed onto it; the
+    temporary file is removed when ``write`` fails or is interrupted, and an OSError
+    becomes a :class:`WriteError` naming ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
         os.replace(tmp, path)
     except BaseException as exc:
         remove_quietly(tmp)

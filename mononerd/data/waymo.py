@@ -87,6 +87,7 @@ from typing import Any, Iterable, Optional, Sequence
 import numpy as np
 
 from mononerd.data.kitti_format import Calibration, anno_from_objects, write_calib
+from mononerd.fileio import atomic_write, atomic_write_via
 from mononerd.geometry import image_boxes_and_truncation, ry_to_alpha, wrap_angle
 
 __all__ = [
@@ -231,23 +232,6 @@ def read_sidecar(root: str | os.PathLike, fid: str) -> dict:
         raise WaymoConversionError(f"{path}: not a JSON sidecar ({exc})") from None
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """``data`` written to a temporary name next to ``path``, then renamed onto it."""
-    _atomic_via(path, lambda tmp: tmp.write_bytes(data))
-
-
-def _atomic_via(path: Path, write) -> None:
-    """``write(tmp_path)`` then rename onto ``path``; the temporary file is removed when
-    ``write`` fails or is interrupted."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _label_text(anno: dict) -> str:
     from mononerd.data.kitti_format import format_label_line
 
@@ -381,13 +365,13 @@ def convert_frame(frame, tf, dataset_pb2, frame_utils, where: str) -> dict[str, 
 def _write_frame(base: Path, fid: str, data: dict, meta: dict) -> None:
     from mononerd.data.synthetic import _save_png
 
-    _atomic_via(base / "image_2" / f"{fid}.png", lambda p: _save_png(p, data["image"], 1))
-    _atomic_via(base / "calib" / f"{fid}.txt", lambda p: write_calib(p, data["calib"]))
-    _atomic_write(base / "velodyne" / f"{fid}.bin", data["points"].tobytes())
-    _atomic_write(base / "label_2" / f"{fid}.txt", _label_text(data["anno"]).encode())
+    atomic_write_via(base / "image_2" / f"{fid}.png", lambda p: _save_png(p, data["image"], 1))
+    atomic_write_via(base / "calib" / f"{fid}.txt", lambda p: write_calib(p, data["calib"]))
+    atomic_write(base / "velodyne" / f"{fid}.bin", data["points"].tobytes(), fsync=False)
+    atomic_write(base / "label_2" / f"{fid}.txt", _label_text(data["anno"]), fsync=False)
     side = dict(meta, image_shape=list(data["image"].shape[:2]), pose=data["pose"].tolist(),
                 objects=data["objects"])
-    _atomic_write(base / _SIDECAR_DIR / f"{fid}.json", (json.dumps(side) + "\n").encode())
+    atomic_write(base / _SIDECAR_DIR / f"{fid}.json", json.dumps(side) + "\n", fsync=False)
 
 
 # ---------------------------------------------------------------------------
@@ -425,7 +409,8 @@ def _write_split(out: Path, split: str) -> list[str]:
         if data.get("split") == split:
             ids.extend(data["frames"])
     ids = sorted(set(ids))
-    _atomic_write(out / "ImageSets" / f"{split}.txt", "".join(i + "\n" for i in ids).encode())
+    atomic_write(out / "ImageSets" / f"{split}.txt", "".join(i + "\n" for i in ids),
+                 fsync=False)  # fmt: skip
     return ids
 
 
@@ -509,9 +494,9 @@ def convert_segments(paths: Iterable[str | os.PathLike], out: str | os.PathLike,
                     converted += 1
                 ids.append(fid)
                 bar.update()
-            _atomic_write(manifest, (json.dumps({"segment": segment, "file": path.name,
+            atomic_write(manifest, (json.dumps({"segment": segment, "file": path.name,
                                                  "split": split, "every": every,
-                                                 "frames": ids}) + "\n").encode())
+                                                 "frames": ids}) + "\n").encode(), fsync=False)
     finally:
         bar.close()
     frames = _write_split(out, split)

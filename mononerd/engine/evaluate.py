@@ -44,6 +44,7 @@ from mononerd.engine.model import (
     load_trained_model,
     resolve_device,
 )
+from mononerd.engine.waymo_eval import format_waymo, waymo_result
 from mononerd.eval.kitti import evaluate, format_results, load_annos
 from mononerd.fileio import atomic_write, output_dir
 
@@ -99,9 +100,7 @@ def evaluate_model(
         "seconds": time.perf_counter() - t0,
         "out_dir": str(out_dir) if out_dir is not None else None,
     }
-    from mononerd.engine.waymo_eval import waymo_result  # None unless a converted Waymo root
-
-    waymo = waymo_result(cfg, ids, dt_annos, out_dir, exact) if split != "test" else None
+    waymo = waymo_result(cfg, ids, dt_annos, out_dir, exact, split) if split != "test" else None
     if waymo is not None:
         result["waymo"] = waymo
     if out_dir is not None:
@@ -246,8 +245,6 @@ def run_cli(args: argparse.Namespace) -> int:
     if res["kitti"] is not None:
         sys.stdout.write(format_results(res["kitti"]))
     if res.get("waymo") is not None:  # a converted Waymo split (mononerd.engine.waymo_eval)
-        from mononerd.engine.waymo_eval import format_waymo
-
         sys.stdout.write(format_waymo(res["waymo"]))
     if res["depth_mae"] is not None:
         print(f"depth MAE (rendered vs LiDAR, {res['frames']} frames): {res['depth_mae']:.3f} m")

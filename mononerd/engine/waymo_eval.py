@@ -34,15 +34,12 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from mononerd.fileio import atomic_write
+
 __all__ = ["detection_frames", "format_waymo", "waymo_result", "write_frames"]
 
-# convert-waymo writes every split's frames where KITTI keeps its labelled ones
-# (``ROOT/training``): any split name but "test" (mononerd.data.kitti.split_dir)
-_SPLIT = "val"
-
-
 def detection_frames(root: str | Path, ids: Sequence[str], dt_annos: Sequence[dict],
-                     exact: Optional[Sequence[dict]] = None) -> list:
+                     exact: Optional[Sequence[dict]] = None, split: str = "val") -> list:
     """Frames in the input layout of :func:`mononerd.eval.waymo.evaluate` for the frames
     ``ids`` of the converted dataset at ``root`` and their detections ``dt_annos``
     (KITTI annotations, :mod:`mononerd.data.kitti_format`, with scores).
@@ -50,7 +47,8 @@ def detection_frames(root: str | Path, ids: Sequence[str], dt_annos: Sequence[di
     ``exact``: per frame, the unrounded ``location``, ``dimensions``, ``rotation_y`` and
     ``score`` of the same detections (row for row,
     :func:`mononerd.data.kitti_output.kitti_detections`); the boxes and scores are taken
-    from there, the classes from ``dt_annos``.
+    from there, the classes from ``dt_annos``. ``split``: the frames' split (their calib
+    files are :func:`mononerd.data.kitti.frame_file`'s).
     """
     from mononerd.data.kitti import frame_file
     from mononerd.data.kitti_format import read_calib
@@ -63,7 +61,7 @@ def detection_frames(root: str | Path, ids: Sequence[str], dt_annos: Sequence[di
     frames = []
     for i, (fid, dt) in enumerate(zip(ids, dt_annos)):
         side = read_sidecar(root, fid)
-        calib = read_calib(frame_file(root, _SPLIT, "calib", fid))
+        calib = read_calib(frame_file(root, split, "calib", fid))
         T = calib.velo_to_rect()
         objs = side.get("objects", [])
         frame: dict[str, Any] = {"frame_id": fid}
@@ -90,7 +88,7 @@ def detection_frames(root: str | Path, ids: Sequence[str], dt_annos: Sequence[di
 
 def waymo_result(cfg, ids: Sequence[str], dt_annos: Sequence[dict],
                  out_dir: Optional[str | Path] = None,
-                 exact: Optional[Sequence[dict]] = None) -> Optional[dict]:
+                 exact: Optional[Sequence[dict]] = None, split: str = "val") -> Optional[dict]:
     """The Waymo AP / APH (:func:`mononerd.eval.waymo.evaluate`'s dict) of the detections
     when ``cfg.data.root`` is a converted Waymo dataset, else None. ``exact``: the
     unrounded detections (:func:`detection_frames`). With ``out_dir`` the frames are
@@ -101,18 +99,15 @@ def waymo_result(cfg, ids: Sequence[str], dt_annos: Sequence[dict],
         return None
     from mononerd.eval.waymo import evaluate
 
-    frames = detection_frames(cfg.data.root, ids, dt_annos, exact)
+    frames = detection_frames(cfg.data.root, ids, dt_annos, exact, split)
     if out_dir is not None:
         write_frames(Path(out_dir) / "waymo_frames.json.gz", frames)
     return evaluate(frames)
 
 
 def write_frames(path: Path, frames: list) -> None:
-    """``{"frames": frames}`` as gzipped JSON (written to a temporary name, then renamed)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with gzip.open(tmp, "wt", encoding="utf-8") as f:
-        json.dump({"frames": frames}, f)
-    tmp.replace(path)
+    """``{"frames": frames}`` as gzipped JSON (:func:`mononerd.fileio.atomic_write`)."""
+    atomic_write(path, gzip.compress(json.dumps({"frames": frames}).encode("utf-8")))
 
 
 def format_waymo(result: dict) -> str:

@@ -229,19 +229,19 @@ def test_resume_skips_converted_frames_and_redoes_unfinished_ones(waymo_data, tm
     (out / "segments" / f"{seg.stem}.json").unlink()
     for p in (out / "training").rglob("synthetic_002.*"):
         p.unlink()
-    real = wm._atomic_write
+    real = wm.atomic_write
 
-    def dying(path, data):
+    def dying(path, data, **kw):
         if path.name == "synthetic_002.json":
             raise KeyboardInterrupt
-        real(path, data)
+        return real(path, data, **kw)
 
-    wm._atomic_write = dying
+    wm.atomic_write = dying
     try:
         with pytest.raises(KeyboardInterrupt):
             wm.convert_segments([seg], out, "val", progress=False)
     finally:
-        wm._atomic_write = real
+        wm.atomic_write = real
     assert not (out / "training" / "waymo" / "synthetic_002.json").exists()
     assert not (out / "segments" / f"{seg.stem}.json").exists()
     assert not list(out.rglob(".*.tmp*"))
