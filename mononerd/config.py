@@ -298,7 +298,11 @@ class LidarTeacherConfig:
 class ModelConfig:
     """The detector. ``channels``: the frustum / voxel feature width (32).
     ``ops_backend``: backend of every fused op (auto | torch | cpp | triton).
-    ``channels_last``: run the voxel sampling on channels-last-3d features.
+    ``channels_last``: run MonoNeRD's 3D stages (the fields' convs, the voxel sampling and
+    the voxel convs; they have no BatchNorm) on channels-last-3d tensors (NCDHW
+    otherwise; the same math, summed in another order). The LiDAR teacher ignores it:
+    its BatchNorm3d loses precision on channels-last-3d input in PyTorch's CPU kernel
+    (relative error 8e-5 against 1e-7 for NCDHW, measured on torch 2.13).
     ``recompute``: parts whose activations are recomputed in the backward instead of
     kept (less memory, one more forward of them): any of ``"backbone"``.
     ``kind``: the model the engine builds, ``mononerd`` (:class:`mononerd.models.MonoNeRD`)

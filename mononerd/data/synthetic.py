@@ -5,7 +5,10 @@ vectorised over rays; no torch):
 
 - a flat textured ground (asphalt road with dashed lane lines, grass beyond),
   a sky gradient with haze, unlabelled buildings along the road;
-- cars (and some vans) built from a body, a cabin and two wheel axles,
+- cars (and some vans) built from a body, a cabin and two wheel axles, with
+  a front and a back that differ (head lights and a grille, a light windscreen;
+  red tail lights and a number plate, a dark rear window), so the heading is
+  visible over the full turn, not only up to a half turn,
   optionally pedestrians (legs, torso, head) and cyclists (bike, rider, head),
   with KITTI-like sizes, random colours, headings mostly along the road, at
   3-60 m, placed without overlap;
@@ -100,7 +103,17 @@ _TYRE = (0.04, 0.04, 0.045)
 _SKIN = (0.78, 0.6, 0.5)
 _TO_LIGHT = np.array([0.35, -0.85, -0.4]) / np.linalg.norm([0.35, -0.85, -0.4])
 # texture codes of the primitives
-_PLAIN, _BODY, _WINDOWS = 0, 1, 2
+_PLAIN, _BODY, _WINDOWS, _CABIN, _VAN = 0, 1, 2, 3, 4
+# per body texture, the rows (y in [-1, 1] down the end face) of its lights and plate
+_LIGHT_ROWS = {_BODY: ((-0.85, -0.2), (0.0, 0.6)), _VAN: ((0.1, 0.45), (0.5, 0.8))}
+# the front / back cues of a car (emitted, not shaded): head lights, tail lights,
+# a grille, a number plate; a light windscreen and a dark rear window
+_HEAD_LIGHT = (1.0, 0.96, 0.82)
+_TAIL_LIGHT = (0.85, 0.06, 0.04)
+_GRILLE = (0.05, 0.05, 0.05)
+_PLATE = (0.92, 0.92, 0.88)
+_WINDSCREEN = (0.5, 0.6, 0.7)
+_REAR_WINDOW = (0.02, 0.02, 0.03)
 # object ids in the id buffer (labelled objects are >= 0)
 GROUND, SKY, STATIC = -1, -2, -3
 
@@ -245,12 +258,12 @@ def _object_prims(name: str, box: np.ndarray, rng: np.random.Generator) -> list[
         if name == "Car":
             return [
                 part(-0.5, 0.5, 0.18, 0.62, 0.5, paint, _BODY),
-                part(-0.33, 0.22, 0.62, 1.0, 0.43, _GLASS),
+                part(-0.33, 0.22, 0.62, 1.0, 0.43, _GLASS, _CABIN),
                 part(0.22, 0.42, *axle),
                 part(-0.42, -0.22, *axle),
             ]
         return [
-            part(-0.5, 0.5, 0.15, 1.0, 0.5, paint, _BODY),
+            part(-0.5, 0.5, 0.15, 1.0, 0.5, paint, _VAN),
             part(0.22, 0.42, *axle),
             part(-0.42, -0.22, *axle),
         ]
@@ -429,6 +442,45 @@ def _slab(origin: np.ndarray, dirs: np.ndarray, half: np.ndarray):
     return t_near, tmin.argmax(axis=0), hit
 
 
+def _ends(local_hit: np.ndarray, axis: np.ndarray, half: np.ndarray):
+    """Where hits lie on the two end faces of a primitive (the faces normal to e_l):
+    ``(front, rear, w, y)`` with ``w`` in [-1, 1] across the face (e_w) and ``y`` in
+    [-1, 1] down it (-1: top)."""
+    inv = np.float32(1.0) / np.maximum(half, 1e-6).astype(np.float32)
+    on_end = axis == 0
+    front = on_end & (local_hit[0] > 0)
+    return front, on_end & ~front, local_hit[2] * inv[2], local_hit[1] * inv[1]
+
+
+def _paint(colour: np.ndarray, mask: np.ndarray, rgb, scale=1.0) -> np.ndarray:
+    """``colour`` [3, ...] with ``rgb * scale`` where ``mask``."""
+    value = np.asarray(rgb, np.float32).reshape((3,) + (1,) * mask.ndim) * scale
+    return np.where(mask[None], value, colour)
+
+
+def _car_cues(colour, tex, local_hit, axis, half, shade):
+    """The front / back cues of a car's or van's body (``_BODY``, ``_VAN``) or cabin.
+
+    The front is the +e_l end (the heading). The body's front face carries two
+    head lights at its outer thirds and a dark grille between; its rear face two
+    wider red tail lights and a light number plate. The cabin's front face is a
+    light windscreen, its rear face a dark rear window. Lights are emitted (not
+    shaded), so they read at any light direction.
+    """
+    front, rear, w, y = _ends(local_hit, axis, half)
+    aw = np.abs(w)
+    if tex in _LIGHT_ROWS:
+        (l0, l1), (p0, p1) = _LIGHT_ROWS[tex]
+        lights = (y > l0) & (y < l1)
+        colour = _paint(colour, front & lights & (aw > 0.55) & (aw < 0.92), _HEAD_LIGHT)
+        colour = _paint(colour, front & lights & (aw < 0.45), _GRILLE)
+        colour = _paint(colour, rear & lights & (aw > 0.45) & (aw < 0.95), _TAIL_LIGHT)
+        return _paint(colour, rear & (aw < 0.25) & (y > p0) & (y < p1), _PLATE)
+    framed = (aw < 0.85) & (y > -0.8) & (y < 0.85)
+    colour = _paint(colour, front & framed, _WINDSCREEN, shade)
+    return _paint(colour, rear & framed, _REAR_WINDOW)
+
+
 def _shade_prim(prims: _Prims, k: int, local_hit: np.ndarray, axis: np.ndarray, dirs_local):
     """Colour [3, ...] of primitive k at local hit points [3, ...] (Lambert + texture)."""
     d_axis = np.take_along_axis(dirs_local, axis[None], 0)[0]
@@ -437,12 +489,14 @@ def _shade_prim(prims: _Prims, k: int, local_hit: np.ndarray, axis: np.ndarray, 
     lambert = np.maximum(np.choose(axis, to_light) * sign, 0)
     shade = 0.45 + 0.55 * lambert
     tex = prims.texture[k]
-    if tex == _BODY:  # a slight vertical gradient and a darker stripe
+    if tex in (_BODY, _VAN):  # a slight vertical gradient and a darker stripe
         rel = local_hit[1] * np.float32(1.0 / max(prims.half[k, 1], 1e-6))
         shade = shade * (0.92 + 0.08 * rel)
         shade = np.where(np.abs(rel - 0.2) < 0.08, shade * 0.6, shade)
     base = prims.albedo[k].astype(np.float32)
     colour = shade[None] * base.reshape((3,) + (1,) * shade.ndim)
+    if tex in (_BODY, _VAN, _CABIN):
+        colour = _car_cues(colour, tex, local_hit, axis, prims.half[k], shade[None])
     if tex == _WINDOWS:  # a grid of windows on the walls
         along = np.where(axis == 0, local_hit[2], local_hit[0])
         wx = (along - np.floor(along * np.float32(1 / 3.2)) * np.float32(3.2)) < 1.6
@@ -815,8 +869,12 @@ MARKER = "SYNTHETIC"  # the marker file of a folder written by make_synthetic
 _INCOMPLETE = "incomplete: mononerd make-synthetic is writing (or was stopped)\n"
 
 
+# the generator's version: a dataset made by an older generator is made again
+GENERATOR_VERSION = 2  # 2: the cars' front / back cues
+
+
 def _stamp(frames: int, seed: int, options: dict) -> str:
-    return f"frames={frames} seed={seed} {sorted(options.items())!r}\n"
+    return f"frames={frames} seed={seed} version={GENERATOR_VERSION} {sorted(options.items())!r}\n"
 
 
 def check_writable(root: Path) -> None:
@@ -843,17 +901,19 @@ def check_writable(root: Path) -> None:
 
 
 def ensure_synthetic(
-    out_dir: str | os.PathLike, frames: int = 200, seed: int = 0, **kwargs
+    out_dir: str | os.PathLike, frames: int = 200, seed: int = 0, progress: bool = True,
+    **kwargs,
 ) -> Path:
     """Create the dataset unless ``out_dir`` already holds one made with the same
-    ``frames``, ``seed`` and options (recorded in ``out_dir/SYNTHETIC``); returns its root.
-    Only a missing, empty or marked folder is written (:func:`check_writable`)."""
+    ``frames``, ``seed``, options and generator version (recorded in
+    ``out_dir/SYNTHETIC``); returns its root. Only a missing, empty or marked folder
+    is written (:func:`check_writable`). ``progress``: a progress bar while generating."""
     root = Path(out_dir)
     stamp = _stamp(frames, seed, kwargs)
     marker = root / MARKER
     if marker.is_file() and marker.read_text() == stamp:
         return root
-    make_synthetic(root, frames, seed, stamp=stamp, **kwargs)
+    make_synthetic(root, frames, seed, progress=progress, stamp=stamp, **kwargs)
     return root
 
 

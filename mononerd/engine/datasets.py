@@ -68,7 +68,7 @@ def ensure_data(cfg: Config, progress: bool = True) -> Path:
     # the options set in the config; the generator's defaults for the rest
     opts = {k: tuple(v) if isinstance(v, list) else v
             for k, v in dataclasses.asdict(syn).items() if v is not None}
-    ensure_synthetic(root, **opts)
+    ensure_synthetic(root, progress=progress, **opts)
     if progress and marker.read_text() != before:
         print(f"generated the synthetic dataset ({syn.frames} frames) in {root}", flush=True)
     return root

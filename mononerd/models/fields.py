@@ -60,7 +60,12 @@ class SDFField(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, frustum: Tensor) -> tuple[Tensor, Tensor]:
+        """A channels-last-3d ``frustum`` gives channels-last-3d features (and a
+        contiguous sdf); any other, the slices of the last conv's NCDHW output."""
         out = self.net(frustum)
+        if out.is_contiguous(memory_format=torch.channels_last_3d) and not out.is_contiguous():
+            return (out[:, 0].contiguous(),
+                    out[:, 1:].contiguous(memory_format=torch.channels_last_3d))
         return out[:, 0], out[:, 1:]
 
 

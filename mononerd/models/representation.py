@@ -96,6 +96,8 @@ class Representation(nn.Module):
         h, w = feat.shape[-2:]
         t, s, depth_range = self.planes(B, image.device)
         frustum = self.frustum(feat, s)                                 # [B, C, D, h, w]
+        if cfg.channels_last:  # the 3D convs and the voxel sampling in channels-last-3d
+            frustum = frustum.contiguous(memory_format=torch.channels_last_3d)
         image_size = pixel_extent(h, w, self.stride)
         if self.sdf_field is None:
             out["volume"] = self.voxels(frustum, None, P2, image_size, depth_range, backend)

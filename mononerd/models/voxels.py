@@ -56,4 +56,5 @@ class VoxelFeatures(nn.Module):
     def forward(self, features: Tensor, density: Optional[Tensor], proj: Tensor,
                 image_size, depth_range, backend: str = "auto") -> Tensor:
         v = self.sample(features, density, proj, image_size, depth_range, backend)
-        return self.pool(self.convs(v.contiguous()))
+        fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
+        return self.pool(self.convs(v.contiguous(memory_format=fmt)))

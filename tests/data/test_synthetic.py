@@ -204,3 +204,49 @@ def test_cli(tmp_path, capsys):
         parser.parse_args(["--out", str(tmp_path), "--size", "abc"])
     args = parser.parse_args(["--out", str(tmp_path), "--small"])
     assert args.small
+
+
+def _one_car(ry: float, z: float = 10.0):
+    """The colour buffer [3, H, W] (before haze) and ids of one car at (0, 1.65, z),
+    heading ry, seen by a KITTI-like camera at 96 x 320."""
+    rng = np.random.default_rng(0)
+    scene = S._make_scene(rng, S.SyntheticConfig(objects=(0, 0), buildings=(0, 0)))
+    box = np.array([0.0, scene.ground_y, z, 1.5, 1.6, 3.9, ry])
+    parts = S._object_prims("Car", box, rng)
+    scene.prims = S._Prims(
+        centre=np.array([p[0] for p in parts]), ry=np.full(len(parts), ry),
+        half=np.array([p[1] for p in parts]), albedo=np.array([p[2] for p in parts]),
+        texture=np.array([p[3] for p in parts]), owner=np.zeros(len(parts), int))  # fmt: skip
+    calib = S._camera(rng, (96, 320))
+    origin, dirs = S._pixel_rays(calib.P2, (96, 320))
+    regions = S._image_regions(scene, calib.P2, (96, 320))
+    colour, _, ids, _, _ = S._cast(scene, origin, dirs, regions)
+    return colour, ids
+
+
+def _pixels_of(colour: np.ndarray, rgb) -> int:
+    return int((np.abs(colour - np.float32(rgb)[:, None, None]).max(0) < 1e-6).sum())
+
+
+@pytest.mark.parametrize("turn", [0.0, 0.3, -0.4])
+def test_cars_show_their_front_and_back(turn):
+    """A car's front (its heading, +e_l) has head lights and a light windscreen, its
+    back tail lights and a dark rear window: the heading is visible over the full turn."""
+    facing, _ = _one_car(np.pi / 2 + turn)  # heading -z: towards the camera
+    away, ids = _one_car(-np.pi / 2 + turn)  # heading +z: away from it
+    assert (ids == 0).sum() > 150
+    assert _pixels_of(facing, S._HEAD_LIGHT) >= 4 and _pixels_of(facing, S._TAIL_LIGHT) == 0
+    assert _pixels_of(away, S._TAIL_LIGHT) >= 4 and _pixels_of(away, S._HEAD_LIGHT) == 0
+    assert _pixels_of(away, S._REAR_WINDOW) >= 4 and _pixels_of(facing, S._REAR_WINDOW) == 0
+    assert _pixels_of(away, S._PLATE) >= 1 and _pixels_of(facing, S._GRILLE) >= 1
+
+
+def test_an_older_generators_dataset_is_made_again(tmp_path, monkeypatch):
+    root = S.ensure_synthetic(tmp_path / "s", frames=1, seed=0, size=(64, 200), progress=False)
+    before = (root / S.MARKER).read_text()
+    assert f"version={S.GENERATOR_VERSION}" in before
+    monkeypatch.setattr(S, "GENERATOR_VERSION", S.GENERATOR_VERSION + 1)
+    calls = []
+    monkeypatch.setattr(S, "make_synthetic", lambda *a, **k: calls.append(a))
+    S.ensure_synthetic(tmp_path / "s", frames=1, seed=0, size=(64, 200), progress=False)
+    assert len(calls) == 1

@@ -60,6 +60,50 @@ def test_real_demo_quick_end_to_end(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(MonoNeRD is None, reason="mononerd.models.MonoNeRD cannot be imported")
+def test_real_demo_quick_full_recipe(tmp_path, monkeypatch):
+    """`mononerd demo --quick --recipe full`: the teacher, then the two students on the
+    same data and steps; the second one imitates the teacher and trains the 2D head, and
+    the report shows the untrained model, both students and the teacher side by side."""
+    import json
+    import re
+
+    from mononerd.cli import main
+    from mononerd.engine import demo
+
+    monkeypatch.setattr(demo, "QUICK_PICTURES", 1)
+    out = tmp_path / "report"
+    assert main(["demo", "--quick", "--recipe", "full", "--out", str(out), "--data",
+                 str(tmp_path / "data"), "--quiet"]) == 0  # fmt: skip
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["recipe"] == "full"
+    assert metrics["steps"] == metrics["full"]["steps"] == metrics["teacher"]["steps"] == 12
+    for res in (metrics["trained"], metrics["full"]["trained"], metrics["teacher"]["trained"]):
+        assert set(res["Car@loose"]["bev"]["R40"]) == {"easy", "moderate", "hard"}
+    assert metrics["full"]["depth_mae"] > 0
+    assert set(metrics["phase_seconds"]) == {"data", "untrained", "teacher", "student",
+                                             "student_full", "pictures"}  # fmt: skip
+    # the second student trained with both switched on, the first with neither
+    logs = {run: [json.loads(x) for x in (out / run / "log.jsonl").read_text().splitlines()]
+            for run in ("run", "run_full", "teacher")}  # fmt: skip
+    steps = {run: [r for r in recs if "loss" in r and "eval" not in r]
+             for run, recs in logs.items()}  # fmt: skip
+    full_terms, plain_terms = set(steps["run_full"][-1]), set(steps["run"][-1])
+    assert {"imitation", "aux_2d"} <= full_terms, full_terms
+    assert not {"imitation", "aux_2d"} & plain_terms, plain_terms
+    table = (out / "ap_table.txt").read_text()
+    for title in ("# student\n", "# student + imitation + 2D head\n", "# LiDAR teacher\n",
+                  "# untrained\n"):
+        assert title in table
+    page = (out / "index.html").read_text()
+    assert "<th>student</th><th>student + imitation + 2D head</th><th>LiDAR teacher</th>" in page
+    links = re.findall(r'(?:src|href)="([^"]+)"', page)
+    assert "loss_full.png" in links and any(x.startswith("pictures_full/") for x in links)
+    for link in links:
+        assert (out / link).is_file(), link
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(MonoNeRD is None, reason="mononerd.models.MonoNeRD cannot be imported")
 def test_train_with_a_teacher_from_the_command_line(synth_root, tmp_path, capsys):
     """``mononerd train --teacher MODULE:NAME`` trains with feature imitation; without
     the flag it is a clear error; the checkpoint (no teacher inside) evaluates without

@@ -72,6 +72,33 @@ def test_torch_backend_equals_fused_backend(tiny_data):
             assert _rel(x, y) <= 1e-4
 
 
+def test_channels_last_equals_ncdhw(tiny_data):
+    """``model.channels_last``: the 3D stages on channels-last-3d tensors compute the same
+    outputs, losses and gradients as on NCDHW (the convs sum in another order), and the
+    voxel convs really run channels-last."""
+    cfg = tiny_config(**{"model.frustum.jitter": False})
+    cfg_cl = tiny_config(**{"model.frustum.jitter": False, "model.channels_last": True})
+    batch = make_batch(cfg, tiny_data)
+    torch.manual_seed(0)
+    a = Representation(cfg.model).train()
+    torch.manual_seed(0)
+    b = Representation(cfg_cl.model).train()
+    seen = []
+    b.voxels.convs.register_forward_pre_hook(lambda mod, args: seen.append(
+        args[0].is_contiguous(memory_format=torch.channels_last_3d)))
+    oa, ga = _run(a, batch)
+    ob, gb = _run(b, batch)
+    assert seen == [True]
+    for k in ("volume", "rgb", "depth"):
+        assert _rel(ob[k], oa[k]) <= 1e-5, k
+    for k in oa["losses"]:
+        assert _rel(ob["losses"][k], oa["losses"][k]) <= 1e-5, k
+    for x, y in zip(ga, gb):
+        assert (x is None) == (y is None)
+        if x is not None:
+            assert _rel(y, x) <= 1e-4
+
+
 def test_batch_of_two_equals_two_batches_of_one(tiny_data):
     """Outputs, losses (the batch loss is the mean of the frames' losses) and gradients.
     BatchNorm uses its running statistics here: in training its batch statistics couple
