@@ -21,7 +21,6 @@ data:
     val_fraction: 0.2
 model:
   channels: 16
-  channels_last: true       # the 3D convs in channels-last-3d: 10% faster steps on this CPU
   backbone:
     stem: 16
     widths: [16, 32, 32, 32]

@@ -189,13 +189,14 @@ def neck_call(path: str, quick: bool):
     return call
 
 
-def layout_call(layout: str, quick: bool):
-    """The KITTI representation's forward + backward with the voxel sampling on NCDHW
-    or channels-last-3d frustum features."""
+def layout_call(layout: str, quick: bool, config: str = "kitti"):
+    """The ``config`` representation's forward + backward with its 3D stages (the fields'
+    convs, the voxel sampling, the voxel convs) on NCDHW or channels-last-3d tensors
+    (``model.channels_last``)."""
     from mononerd.models import MonoNeRD
 
     torch.manual_seed(0)
-    cfg = _config("kitti", "auto", quick)
+    cfg = _config(config, "auto", quick)
     cfg.model.channels_last = layout == "channels_last_3d"
     rep = MonoNeRD(cfg).train().representation
     batch = make_batch(cfg)
@@ -205,6 +206,21 @@ def layout_call(layout: str, quick: bool):
         (sum(out["losses"].values()) + out["volume"].mean()).backward()
 
     return call
+
+
+def layout_rows(quick: bool = False) -> list[Row]:
+    """``model.channels_last`` at the KITTI and the synthetic (demo) sizes."""
+    out = []
+    for config, repeat in (("kitti", 1), ("synthetic", 7)):
+        secs = {lay: timeit(layout_call(lay, quick, config), repeat=repeat,
+                            warmup=0 if repeat == 1 else 2)
+                for lay in ("ncdhw", "channels_last_3d")}  # fmt: skip
+        out.append(Row("representation fwd+bwd", f"{config} config, B=1"
+                       + (" (quick sizes)" if quick else ""), "3D stages' layout",
+                       {"NCDHW": 1e3 * secs["ncdhw"],
+                        "channels-last-3d": 1e3 * secs["channels_last_3d"]},
+                       "ms", "model.channels_last; the whole step, not the op alone"))
+    return out
 
 
 def rows(quick: bool = False) -> list[Row]:
@@ -221,13 +237,7 @@ def rows(quick: bool = False) -> list[Row]:
         out.append(Row("neck", case, "peak extra memory, fwd+bwd",
                        {"kept pixels": mem["kept"] / 1e6, "full resolution": mem["full"] / 1e6},
                        "MB", ""))
-    secs = {lay: timeit(layout_call(lay, quick), repeat=1, warmup=0)
-            for lay in ("ncdhw", "channels_last_3d")}
-    out.append(Row("representation fwd+bwd", "kitti config, B=1" + (" (quick sizes)" if quick
-                                                                      else ""),
-                   "voxel-sampling layout", {"NCDHW": 1e3 * secs["ncdhw"],
-                                             "channels-last-3d": 1e3 * secs["channels_last_3d"]},
-                   "ms", "model.channels_last; the whole step, not the op alone"))
+    out += layout_rows(quick)
     case = "kitti config, B=1, auto" + (" (quick sizes)" if quick else "")
     variants = {"none": (), "backbone": ("backbone",)}
     secs = {k: timeit(representation_call("kitti", "auto", quick, v), repeat=1, warmup=0)

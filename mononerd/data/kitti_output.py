@@ -98,6 +98,10 @@ def kitti_detections(boxes_lidar, scores, labels, class_names: Sequence[str],
     boxes = _np64(boxes_lidar).reshape(-1, 7)
     scores = _np64(scores).reshape(-1)
     labels = _np64(labels).reshape(-1).astype(np.int64)
+    if labels.size and (labels.min() < 0 or labels.max() >= len(class_names)):
+        bad = int(labels[(labels < 0) | (labels >= len(class_names))][0])
+        raise ValueError(f"labels must be 0-based indices into class_names "
+                         f"({len(class_names)} classes: {list(class_names)}), got {bad}")
     H, W = camera.original_image_shape()
     P = camera.original_projection()
 

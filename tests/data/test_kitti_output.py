@@ -91,6 +91,13 @@ def test_kitti_lines_of_no_detections():
     assert kitti_lines(np.zeros((0, 7)), [], [], ("Car",), _camera(P2)) == []
 
 
+@pytest.mark.parametrize("label", [1, -1])
+def test_kitti_lines_refuse_a_label_outside_the_classes(label):
+    box = np.array([[10.0, 0.0, -1.0, 3.9, 1.6, 1.5, 0.0]])
+    with pytest.raises(ValueError, match=rf"0-based indices into class_names .*got {label}"):
+        kitti_lines(box, [0.9], [label], ("Car",), _camera(P2))
+
+
 def test_kitti_detections_are_the_lines_unrounded():
     """The unrounded values are the kept boxes' float64 camera boxes (row for row with
     the lines; the dropped boxes left out), and the lines round them."""

@@ -145,7 +145,9 @@ def test_conversion_gives_the_generators_scenes(waymo_data):
         # image: the JPEG of the generator's image
         g_img = read_image(kitti / "training" / "image_2" / f"{gen}.png").astype(float)
         c_img = read_image(out / "training" / "image_2" / f"{fid}.png").astype(float)
-        assert c_img.shape == g_img.shape and np.abs(c_img - g_img).mean() < 2.0
+        # (JPEG's loss: a mean of about 2 levels, the cars' sharp lights included; another
+        # frame's image would be off by tens)
+        assert c_img.shape == g_img.shape and np.abs(c_img - g_img).mean() < 3.0
         # points: the same rays, in the vehicle frame
         g_pts = read_velodyne(kitti / "training" / "velodyne" / f"{gen}.bin").astype(np.float64)
         c_pts = read_velodyne(out / "training" / "velodyne" / f"{fid}.bin").astype(np.float64)

@@ -51,7 +51,8 @@ def test_synthetic_options_are_passed_as_set(tmp_path, monkeypatch):
     cfg = load_config("kitti", **{"data.root": str(tmp_path / "d")})
     cfg.data.synthetic = SyntheticDataConfig(frames=3, size=[96, 320], pedestrians=False)
     ensure_data(cfg, progress=False)
-    assert calls == [{"frames": 3, "seed": 0, "size": (96, 320), "pedestrians": False}]
+    assert calls == [{"frames": 3, "seed": 0, "size": (96, 320), "pedestrians": False,
+                      "progress": False}]
     fields = {f.name for f in dataclasses.fields(synthetic.SyntheticConfig)}
     assert {f.name for f in dataclasses.fields(SyntheticDataConfig)} - fields == {"frames",
                                                                                   "seed"}

@@ -108,3 +108,27 @@ def test_demo_quick_end_to_end(tiny_cfg, tmp_path, synth_root, monkeypatch, caps
 def test_demo_needs_a_config_that_exists(tmp_path, capsys):
     assert main(["demo", "--config", str(tmp_path / "nope.yaml"), "--out", str(tmp_path)]) == 1
     assert "nope.yaml" in capsys.readouterr().err
+
+
+def test_demo_config_schedules():
+    """The full recipe's schedules; ``--epochs`` scales their LR decays; ``--quick``
+    replaces them."""
+    from mononerd.engine.demo import FULL_RECIPE, demo_config
+
+    sched = FULL_RECIPE["student_schedule"]
+    cfg = demo_config("synthetic", schedule=sched)
+    assert cfg.train.epochs == sched["train.epochs"]
+    assert list(cfg.train.decay_epochs) == sched["train.decay_epochs"]
+    cfg = demo_config("synthetic", epochs=2 * sched["train.epochs"], schedule=sched)
+    assert list(cfg.train.decay_epochs) == [2 * e for e in sched["train.decay_epochs"]]
+    quick = demo_config("synthetic", quick=True, schedule=sched)
+    assert quick.train.epochs == 2 and str(quick.data.root).endswith("-quick")
+    assert demo_config("synthetic").train.epochs == 30  # the plain demo keeps its config
+
+
+def test_demo_refuses_an_unknown_recipe(tmp_path):
+    from mononerd.engine.demo import run_demo
+
+    with pytest.raises(ValueError, match=r"recipe must be one of \('plain', 'full'\)"):
+        run_demo(tmp_path, recipe="fast")
+    assert not any(tmp_path.iterdir())  # nothing written
