@@ -51,6 +51,20 @@ def _rel(x, ref):
     return float((x - ref).abs().max() / ref.abs().max().clamp_min(1e-12))
 
 
+def _assert_same_run(run, ref, out_tol: float, grad_tol: float) -> None:
+    """``_run`` results ``(out, grads)`` agree: outputs and losses within ``out_tol``,
+    every gradient within ``grad_tol`` (relative, :func:`_rel`)."""
+    (o, g), (o_ref, g_ref) = run, ref
+    for k in ("volume", "rgb", "depth"):
+        assert _rel(o[k], o_ref[k]) <= out_tol, k
+    for k in o_ref["losses"]:
+        assert _rel(o["losses"][k], o_ref["losses"][k]) <= out_tol, k
+    for x, y in zip(g, g_ref):
+        assert (x is None) == (y is None)
+        if x is not None:
+            assert _rel(x, y) <= grad_tol
+
+
 def test_torch_backend_equals_fused_backend(tiny_data):
     cfg_auto = tiny_config(**{"model.frustum.jitter": False})
     cfg_torch = tiny_config(**{"model.frustum.jitter": False, "model.ops_backend": "torch"})
@@ -62,14 +76,7 @@ def test_torch_backend_equals_fused_backend(tiny_data):
     oa, ga = _run(a, batch)
     ob, gb = _run(b, batch)
     assert set(oa["losses"]) == {"rgb", "depth", "sdf"}
-    for k in ("volume", "rgb", "depth"):
-        assert _rel(oa[k], ob[k]) <= 1e-4, k
-    for k in oa["losses"]:
-        assert _rel(oa["losses"][k], ob["losses"][k]) <= 1e-4, k
-    for x, y in zip(ga, gb):
-        assert (x is None) == (y is None)
-        if x is not None:
-            assert _rel(x, y) <= 1e-4
+    _assert_same_run((ob, gb), (oa, ga), 1e-4, 1e-4)
 
 
 def test_channels_last_equals_ncdhw(tiny_data):
@@ -89,14 +96,7 @@ def test_channels_last_equals_ncdhw(tiny_data):
     oa, ga = _run(a, batch)
     ob, gb = _run(b, batch)
     assert seen == [True]
-    for k in ("volume", "rgb", "depth"):
-        assert _rel(ob[k], oa[k]) <= 1e-5, k
-    for k in oa["losses"]:
-        assert _rel(ob["losses"][k], oa["losses"][k]) <= 1e-5, k
-    for x, y in zip(ga, gb):
-        assert (x is None) == (y is None)
-        if x is not None:
-            assert _rel(y, x) <= 1e-4
+    _assert_same_run((ob, gb), (oa, ga), 1e-5, 1e-4)
 
 
 def test_batch_of_two_equals_two_batches_of_one(tiny_data):
