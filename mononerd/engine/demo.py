@@ -263,12 +263,11 @@ def run_demo(
     say(f"[demo] config {cfg.name} ({cfg.source}), data {cfg.data.root}, device {device}"
         + (", the full recipe (teacher, then two students)" if full else ""))
     phases: dict[str, float] = {}
-    clock = _PhaseClock(phases)
-    with clock("data"):
+    with _timed(phases, "data"):
         prepare_data(cfg, [cfg.data.train_split, cfg.data.val_split], progress=progress)
 
     say("[demo] evaluating the untrained model on val")
-    with clock("untrained"):
+    with _timed(phases, "untrained"):
         model = build_model(cfg, model_factory, cfg.train.seed).to(device)
         untrained = evaluate_model(model, cfg, cfg.data.val_split, out / "untrained", device,
                                    workers=workers, progress=progress)  # fmt: skip
@@ -280,25 +279,25 @@ def run_demo(
         tcfg = demo_config(FULL_RECIPE["teacher"], quick, str(cfg.data.root), epochs, seed,
                            None, FULL_RECIPE["teacher_schedule"])  # fmt: skip
         say(f"[demo] training the LiDAR teacher ({tcfg.name})")
-        with clock("teacher"):
+        with _timed(phases, "teacher"):
             teacher = train(tcfg, out / "teacher", **common)
 
     say("[demo] training" + (" the student without the teacher" if full else ""))
-    with clock("student"):
+    with _timed(phases, "student"):
         res = train(cfg, out / "run", model_factory=model_factory, **common)
     res_full = None
     if full:
         fcfg = demo_config(config, quick, str(cfg.data.root), epochs, seed,
                            {**(overrides or {}), **FULL_RECIPE["student_full"]}, schedule)
         say("[demo] training the student with the teacher's imitation and the 2D head")
-        with clock("student_full"):
+        with _timed(phases, "student_full"):
             res_full = train(fcfg, out / "run_full", model_factory=model_factory,
                              teacher_factory=checkpoint_teacher(out / "teacher" / "last.pt"),
                              **common)  # fmt: skip
 
     say("[demo] pictures")
     count = QUICK_PICTURES if quick else PICTURES
-    with clock("pictures"):
+    with _timed(phases, "pictures"):
         pictures = {"": _pictures(cfg, out / "run", out / "pictures", device, model_factory,
                                   count)}  # fmt: skip
         losses = {"": loss_curve(out / "run" / "log.jsonl", out / "loss.png",
@@ -319,19 +318,14 @@ def run_demo(
     return {**metrics, "report": str(index)}
 
 
-class _PhaseClock:
-    """``with clock(name):`` adds the block's wall time (s) to ``phases[name]``."""
-
-    def __init__(self, phases: dict[str, float]):
-        self.phases = phases
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.phases[name] = self.phases.get(name, 0.0) + time.perf_counter() - t0
+@contextlib.contextmanager
+def _timed(phases: dict[str, float], name: str):
+    """``with _timed(phases, name):`` adds the block's wall time (s) to ``phases[name]``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        phases[name] = phases.get(name, 0.0) + time.perf_counter() - t0
 
 
 def _pictures(cfg: Config, run: Path, folder: Path, device: str, model_factory,
